@@ -1,0 +1,132 @@
+# clampless: one entry point. `make check` and `make run` install what they need (deps) and build (all).
+# Layout: src/*.c, src/*.cpp, src/match/*.cpp and drivers/*.c form libclampless.a; every program, test and
+# benchmark links it. tests/test_<module>.c is one cmocka binary a module; tools/<prog>/*.c one program each.
+
+SAN     ?=
+BUILD   ?= build$(if $(SAN),-san)
+PREFIX  ?= /usr/local
+SYSCONFDIR ?= /etc
+UNITDIR ?= /etc/systemd/system
+
+CC      ?= cc
+CXX     ?= c++
+PKGS    := opencv4 eigen3 aravis-0.8 libmodbus libsystemd libconfig jansson
+TEST_PKGS := cmocka
+
+# Debian packages the build and tests need; `make deps` installs the missing ones once.
+DEB_PKGS := build-essential pkg-config libopencv-dev libeigen3-dev libflann-dev liblz4-dev libaravis-dev \
+            libusb-1.0-0-dev aravis-tools libmodbus-dev libcmocka-dev libsystemd-dev libconfig-dev \
+            libjansson-dev mbpoll
+# Only the comparison benchmarks need PCL (a large install), so only `make bench` asks for it.
+DEB_BENCH_PKGS := libpcl-dev
+
+HAVE_ARAVIS := $(shell pkg-config --exists aravis-0.8 2>/dev/null && echo 1)
+
+WARN    := -Wall -Wextra -Werror
+SANITIZERS := -fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined
+SANFLAGS := $(if $(SAN),$(SANITIZERS))
+OPT     ?= -O2 -g
+PKG_CFLAGS := $(shell pkg-config --cflags $(PKGS) 2>/dev/null)
+PKG_LIBS   := $(shell pkg-config --libs $(PKGS) 2>/dev/null) -llz4
+CPPFLAGS += -Iinclude -Isrc -D_GNU_SOURCE -MMD -MP $(if $(HAVE_ARAVIS),-DHAVE_ARAVIS=1)
+CFLAGS  += -std=c11 $(OPT) $(WARN) $(SANFLAGS) -pthread
+CXXFLAGS += -std=c++17 $(OPT) $(WARN) $(SANFLAGS) -pthread
+LDFLAGS += $(SANFLAGS) -pthread
+LDLIBS  += $(PKG_LIBS) -lstdc++ -lm
+
+CORE_SRC := $(wildcard src/*.c src/*.cpp src/match/*.cpp drivers/*.c)
+CORE_OBJ := $(patsubst %,$(BUILD)/%.o,$(CORE_SRC))
+LIB      := $(BUILD)/libclampless.a
+
+PROGS    := $(notdir $(patsubst %/,%,$(dir $(wildcard tools/*/main.c src/clamplessd/main.c))))
+PROG_BIN := $(addprefix $(BUILD)/,$(filter-out bench,$(PROGS)))
+BENCH_SRC := $(wildcard tools/bench/bench_*.c tools/bench/bench_*.cpp)
+BENCH_BIN := $(patsubst tools/bench/%,$(BUILD)/bench/%,$(basename $(filter-out %_pcl.cpp,$(BENCH_SRC))))
+TEST_SRC := $(wildcard tests/test_*.c)
+TEST_BIN := $(patsubst tests/%.c,$(BUILD)/tests/%,$(TEST_SRC))
+TEST_HELPERS := $(patsubst %,$(BUILD)/%.o,$(wildcard tests/support/*.c))
+
+.PHONY: all deps deps-bench check bench run install clean
+all: $(LIB) $(PROG_BIN) $(TEST_BIN) $(BENCH_BIN)
+
+deps:
+	@missing=$$(for p in $(DEB_PKGS); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q '^install ok installed' || echo $$p; done); \
+	if [ -z "$$missing" ]; then exit 0; fi; \
+	if [ "$$(id -u)" != 0 ]; then echo "missing packages; run as root: apt-get install -y $$missing"; exit 1; fi; \
+	echo "installing: $$missing"; \
+	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing
+
+deps-bench: deps
+	@missing=$$(for p in $(DEB_BENCH_PKGS); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q '^install ok installed' || echo $$p; done); \
+	if [ -z "$$missing" ]; then exit 0; fi; \
+	if [ "$$(id -u)" != 0 ]; then echo "missing packages; run as root: apt-get install -y $$missing"; exit 1; fi; \
+	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing
+
+# V=1 shows the full command lines.
+Q := $(if $(V),,@)
+$(BUILD)/%.c.o: %.c
+	@mkdir -p $(dir $@)
+	@$(if $(V),,echo "  CC    $<")
+	$(Q)$(CC) $(CPPFLAGS) $(PKG_CFLAGS) $(CFLAGS) -c $< -o $@
+$(BUILD)/%.cpp.o: %.cpp
+	@mkdir -p $(dir $@)
+	@$(if $(V),,echo "  CXX   $<")
+	$(Q)$(CXX) $(CPPFLAGS) $(PKG_CFLAGS) $(CXXFLAGS) -c $< -o $@
+
+$(LIB): $(CORE_OBJ)
+	@rm -f $@
+	@echo "  AR    $@"
+	$(Q)ar rcs $@ $^
+
+# A program is every .c/.cpp in its folder; clamplessd lives in src/clamplessd/ (not part of the library).
+define prog_rule
+$(BUILD)/$(1): $(patsubst %,$(BUILD)/%.o,$(wildcard tools/$(1)/*.c tools/$(1)/*.cpp src/$(1)/*.c)) $(LIB)
+	@echo "  LD    $$@"
+	$$(Q)$$(CXX) $$(LDFLAGS) $$^ $$(LDLIBS) -o $$@
+endef
+$(foreach p,$(filter-out bench,$(PROGS)),$(eval $(call prog_rule,$(p))))
+
+$(BUILD)/bench/%: $(BUILD)/tools/bench/%.c.o $(LIB)
+	@mkdir -p $(dir $@)
+	@echo "  LD    $@"
+	$(Q)$(CXX) $(LDFLAGS) $^ $(LDLIBS) -o $@
+$(BUILD)/bench/%: $(BUILD)/tools/bench/%.cpp.o $(LIB)
+	@mkdir -p $(dir $@)
+	@echo "  LD    $@"
+	$(Q)$(CXX) $(LDFLAGS) $^ $(LDLIBS) -o $@
+
+$(BUILD)/tests/%: $(BUILD)/tests/%.c.o $(TEST_HELPERS) $(LIB)
+	@mkdir -p $(dir $@)
+	@echo "  LD    $@"
+	$(Q)$(CXX) $(LDFLAGS) $^ $(LDLIBS) $(shell pkg-config --libs $(TEST_PKGS) 2>/dev/null) $(TEST_LDFLAGS_$*) -o $@
+
+# Every test binary runs even when one fails; the summary line counts them and the exit status says.
+check: deps
+	@$(MAKE) --no-print-directory all
+	@pass=0; fail=0; failed=""; \
+	for t in $(TEST_BIN); do \
+	  echo "== $$t"; \
+	  if CL_BUILD=$(BUILD) $$t; then pass=$$((pass+1)); else fail=$$((fail+1)); failed="$$failed $$t"; fi; \
+	done; \
+	echo "tests: $$pass passed, $$fail failed"; \
+	[ -z "$$failed" ] || { echo "failed:$$failed"; exit 1; }
+
+# Benchmarks build apart (build-bench/, -O3 -march=native) so they never mix objects with the test build.
+bench: deps-bench
+	@$(MAKE) --no-print-directory all BUILD=build-bench OPT="-O3 -march=native -g"
+	@for b in $(patsubst $(BUILD)/%,build-bench/%,$(BENCH_BIN)); do echo "== $$b"; CL_BUILD=build-bench $$b || exit 1; done
+
+run: deps
+	@$(MAKE) --no-print-directory all
+	@tools/run.sh $(BUILD)
+
+install: all
+	install -d $(DESTDIR)$(PREFIX)/bin $(DESTDIR)$(SYSCONFDIR)/clampless $(DESTDIR)$(UNITDIR)
+	install -m 0755 $(PROG_BIN) $(DESTDIR)$(PREFIX)/bin/
+	cp -r config/. $(DESTDIR)$(SYSCONFDIR)/clampless/
+	[ ! -f config/clampless.service ] || install -m 0644 config/clampless.service $(DESTDIR)$(UNITDIR)/
+
+clean:
+	rm -rf build build-san build-bench
+
+-include $(CORE_OBJ:.o=.d) $(wildcard $(BUILD)/tests/*.d $(BUILD)/tools/*/*.d $(BUILD)/src/*/*.d)

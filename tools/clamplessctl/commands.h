@@ -1,0 +1,8 @@
+/* clamplessctl's subcommands: one file each (cmd_<name>.c), listed in main.c's table.
+ * Each returns the process exit status: 0 success, 1 failure, 2 bad usage. */
+#ifndef CLAMPLESSCTL_COMMANDS_H
+#define CLAMPLESSCTL_COMMANDS_H
+
+int cmd_version(int argc, char **argv);
+
+#endif

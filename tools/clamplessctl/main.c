@@ -1,0 +1,42 @@
+/* clamplessctl: diagnostics and offline tools for a clampless cell. */
+#include "commands.h"
+
+#include "clampless/log.h"
+
+#include <stdio.h>
+#include <string.h>
+
+struct command {
+	const char *name;
+	int (*run)(int argc, char **argv);
+	const char *summary;
+};
+
+static const struct command commands[] = {
+	{ "version", cmd_version, "print the version and the backends built in" },
+};
+
+static void usage(FILE *f)
+{
+	fprintf(f, "usage: clamplessctl COMMAND [ARGS...]   (clamplessctl COMMAND --help for its options)\n\n");
+	for (size_t i = 0; i < sizeof commands / sizeof commands[0]; i++)
+		fprintf(f, "  %-10s %s\n", commands[i].name, commands[i].summary);
+}
+
+int main(int argc, char **argv)
+{
+	if (argc < 2) {
+		usage(stderr);
+		return 2;
+	}
+	if (!strcmp(argv[1], "--help") || !strcmp(argv[1], "-h") || !strcmp(argv[1], "help")) {
+		usage(stdout);
+		return 0;
+	}
+	for (size_t i = 0; i < sizeof commands / sizeof commands[0]; i++)
+		if (!strcmp(argv[1], commands[i].name))
+			return commands[i].run(argc - 1, argv + 1);
+	fprintf(stderr, "clamplessctl: unknown command '%s'\n", argv[1]);
+	usage(stderr);
+	return 2;
+}
