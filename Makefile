@@ -10,13 +10,13 @@ UNITDIR ?= /etc/systemd/system
 
 CC      ?= cc
 CXX     ?= c++
-PKGS    := opencv4 eigen3 aravis-0.8 libmodbus libsystemd libconfig jansson
+PKGS    := opencv4 eigen3 aravis-0.8 libmodbus libsystemd libconfig jansson zlib
 TEST_PKGS := cmocka
 
 # Debian packages the build and tests need; `make deps` installs the missing ones once.
 DEB_PKGS := build-essential pkg-config libopencv-dev libeigen3-dev libflann-dev liblz4-dev libaravis-dev \
             libusb-1.0-0-dev aravis-tools libmodbus-dev libcmocka-dev libsystemd-dev libconfig-dev \
-            libjansson-dev mbpoll
+            libjansson-dev zlib1g-dev mbpoll
 # Only the comparison benchmarks need PCL (a large install), so only `make bench` asks for it.
 DEB_BENCH_PKGS := libpcl-dev
 

@@ -27,7 +27,7 @@ static int create(const char *name, cl_config **out)
 {
 	cl_config *c = calloc(1, sizeof *c);
 	if (!c)
-		return cl_errorf(-12, "out of memory");
+		return cl_errorf(-ENOMEM, "out of memory");
 	config_init(&c->cfg);
 	snprintf(c->name, sizeof c->name, "%s", name ? name : "(config)");
 	*out = c;
