@@ -1,0 +1,142 @@
+#include "clampless/triangulate.h"
+
+#include "clampless/config.h"
+#include "clampless/error.h"
+
+#include <math.h>
+#include <string.h>
+
+cl_plane cl_plane_from_tf(const cl_tf *T)
+{
+	cl_plane pl = { .n = { T->r[2], T->r[5], T->r[8] } };
+	pl.d = -(pl.n[0] * T->t[0] + pl.n[1] * T->t[1] + pl.n[2] * T->t[2]);
+	return pl;
+}
+
+void cl_triangulate_params_default(cl_triangulate_params *p)
+{
+	memset(p, 0, sizeof *p);
+	p->min_angle_deg = 10.0;
+	for (int i = 0; i < 3; i++) {
+		p->ws_min[i] = -INFINITY;
+		p->ws_max[i] = INFINITY;
+	}
+}
+
+int cl_triangulate_params_from_config(const cl_config *cfg, cl_triangulate_params *p)
+{
+	int rc;
+	long long q;
+	if ((rc = cl_config_doubles(cfg, "cell.workspace_min", p->ws_min, 3)) < 0 ||
+	    (rc = cl_config_doubles(cfg, "cell.workspace_max", p->ws_max, 3)) < 0 ||
+	    (rc = cl_config_double(cfg, "triangulate.min_angle_deg", p->min_angle_deg, 0, 89, &p->min_angle_deg)) < 0 ||
+	    (rc = cl_config_int(cfg, "triangulate.min_quality", p->min_quality, 0, 255, &q)) < 0)
+		return rc;
+	p->min_quality = (uint8_t)q;
+	static const char *const known[] = { "min_angle_deg", "min_quality", NULL };
+	if ((rc = cl_config_check_keys(cfg, "triangulate", known)) < 0)
+		return rc;
+	for (int i = 0; i < 3; i++)
+		if (!(p->ws_min[i] < p->ws_max[i]))
+			return cl_errorf(-CL_ERANGE, "%s: cell.workspace_min[%d] = %g is not below workspace_max[%d] = %g",
+					 cl_config_name(cfg), i, p->ws_min[i], i, p->ws_max[i]);
+	return 0;
+}
+
+/* The plane carried into C, where rays are (x, y, 1): n_C . p_C + d_C = 0. */
+static void plane_in_camera(const cl_camera_model *cam, const cl_plane *pl, double n_c[3], double *d_c)
+{
+	const double *r = cam->T_P_C.r, *t = cam->T_P_C.t;
+	for (int i = 0; i < 3; i++)
+		n_c[i] = r[i] * pl->n[0] + r[3 + i] * pl->n[1] + r[6 + i] * pl->n[2];
+	*d_c = pl->d + pl->n[0] * t[0] + pl->n[1] * t[1] + pl->n[2] * t[2];
+}
+
+/* Cut ray (x, y, 1) of C with the plane; the point back in P. */
+static inline int cut(const cl_camera_model *cam, const double n_c[3], double d_c, double x, double y,
+		      double p_P[3], double *sin_angle)
+{
+	double den = n_c[0] * x + n_c[1] * y + n_c[2];
+	double s = -d_c / den; /* ray parameter: p_C = s (x, y, 1) */
+	if (!(s > 0) || !isfinite(s))
+		return -CL_ERANGE;
+	*sin_angle = fabs(den) / sqrt(x * x + y * y + 1);
+	double pc[3] = { s * x, s * y, s };
+	cl_tf_apply(&cam->T_P_C, pc, p_P);
+	return 0;
+}
+
+int cl_triangulate_pixel(const cl_camera_model *cam, const cl_plane *laser_P, double u, double v, double p_P[3],
+			 double *sin_angle)
+{
+	double n_c[3], d_c, xy[2], sa;
+	plane_in_camera(cam, laser_P, n_c, &d_c);
+	int rc = cl_camera_undistort(cam, u, v, xy);
+	if (rc < 0)
+		return rc;
+	rc = cut(cam, n_c, d_c, xy[0], xy[1], p_P, &sa);
+	if (rc == 0 && sin_angle)
+		*sin_angle = sa;
+	return rc;
+}
+
+int cl_triangulate_profile(const cl_camera_model *cam, const cl_triangulate_params *params,
+			   const cl_plane *laser_P, const cl_profile *in, cl_profile3d *out)
+{
+	if (!cam || !params || !laser_P || !in || !out || (in->n && !in->pts))
+		return cl_errorf(-CL_EINVAL, "triangulate: NULL argument");
+	if (in->n > out->capacity)
+		return cl_errorf(-CL_ERANGE, "triangulate: profile of %u entries does not fit an output of %u points",
+				 in->n, out->capacity);
+	if (in->n > 65536)
+		return cl_errorf(-CL_ERANGE, "triangulate: profile of %u entries: the column index is 16 bits", in->n);
+	out->frame_id = in->frame_id;
+	out->t_ns = in->t_ns;
+	out->n_in = in->n;
+	out->laser_P = *laser_P;
+	memset(&out->dropped, 0, sizeof out->dropped);
+	double n_c[3], d_c;
+	plane_in_camera(cam, laser_P, n_c, &d_c);
+	double sin_min = sin(params->min_angle_deg * (M_PI / 180));
+	/* Below twice the limit the depth error grows as 1 / sin: the quality says so. */
+	double sin_full = sin(fmin(2 * params->min_angle_deg, 90.0) * (M_PI / 180));
+	double inv_full = sin_full > 0 ? 1 / sin_full : 0;
+	const double *lo = params->ws_min, *hi = params->ws_max;
+	uint32_t k = 0;
+	for (uint32_t i = 0; i < in->n; i++) {
+		const cl_line_point *lp = &in->pts[i];
+		if (!(lp->flags & CL_LINE_FOUND) || lp->quality < params->min_quality) {
+			out->dropped.no_line++;
+			continue;
+		}
+		double u = (double)i, v = lp->pos;
+		if (in->along_rows) {
+			u = lp->pos;
+			v = (double)i;
+		}
+		double xy[2], p[3], sa;
+		if (!isfinite(lp->pos) || cl_camera_undistort(cam, u, v, xy) < 0) {
+			out->dropped.invalid++;
+			continue;
+		}
+		if (cut(cam, n_c, d_c, xy[0], xy[1], p, &sa) < 0 || sa < sin_min) {
+			out->dropped.grazing++;
+			continue;
+		}
+		if (!(p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1] && p[2] >= lo[2] &&
+		      p[2] <= hi[2])) {
+			out->dropped.outside++;
+			continue;
+		}
+		double qs = sa * inv_full;
+		cl_point3 *o = &out->pts[k++];
+		o->x = (float)p[0];
+		o->y = (float)p[1];
+		o->z = (float)p[2];
+		o->col = (uint16_t)i;
+		o->quality = qs >= 1 || inv_full == 0 ? lp->quality : (uint8_t)(lp->quality * qs + 0.5);
+		o->flags = lp->flags;
+	}
+	out->n = k;
+	return (int)k;
+}
