@@ -6,6 +6,7 @@
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include <stdint.h>
 #include <string.h>
 #include <errno.h>
 
@@ -290,5 +291,91 @@ int cl_config_check_keys(const cl_config *cfg, const char *section, const char *
 			return cl_errorf(-CL_EFORMAT, "%s:%d: %s%s%s: unknown key", cfg->name, line_of(m),
 					 section && *section ? section : "", section && *section ? "." : "", name);
 	}
+	return 0;
+}
+
+/* The value's type as libconfig would read it: integer, float, boolean, else string. */
+static int value_type(const char *v, long long *i, double *d)
+{
+	char *end;
+	errno = 0;
+	*i = strtoll(v, &end, 0);
+	if (*v && !*end && errno == 0)
+		return CONFIG_TYPE_INT64;
+	*d = strtod(v, &end);
+	if (*v && !*end && isfinite(*d))
+		return CONFIG_TYPE_FLOAT;
+	if (!strcmp(v, "true") || !strcmp(v, "false"))
+		return CONFIG_TYPE_BOOL;
+	return CONFIG_TYPE_STRING;
+}
+
+int cl_config_override(cl_config *cfg, const char *assignment)
+{
+	if (!cfg || !assignment)
+		return cl_errorf(-CL_EINVAL, "config: no override given");
+	const char *eq = strchr(assignment, '=');
+	if (!eq || eq == assignment || (size_t)(eq - assignment) >= 256)
+		return cl_errorf(-CL_EINVAL, "override '%s': expected key=value", assignment);
+	char key[256], val[512];
+	snprintf(key, sizeof key, "%.*s", (int)(eq - assignment), assignment);
+	snprintf(val, sizeof val, "%s", eq + 1);
+	size_t vl = strlen(val);
+	bool quoted = vl >= 2 && val[0] == '"' && val[vl - 1] == '"';
+	if (quoted) {
+		memmove(val, val + 1, vl - 2);
+		val[vl - 2] = 0;
+	}
+	long long iv = 0;
+	double dv = 0;
+	int type = quoted ? CONFIG_TYPE_STRING : value_type(val, &iv, &dv);
+	config_setting_t *s = config_lookup(&cfg->cfg, key);
+	if (!s) {
+		/* create the groups down to the key */
+		config_setting_t *g = config_root_setting(&cfg->cfg);
+		char *part = key, *dot;
+		while ((dot = strchr(part, '.'))) {
+			*dot = 0;
+			config_setting_t *next = config_setting_get_member(g, part);
+			if (!next)
+				next = config_setting_add(g, part, CONFIG_TYPE_GROUP);
+			if (!next || !config_setting_is_group(next))
+				return cl_errorf(-CL_EINVAL, "override '%s': %s is not a group", assignment, part);
+			*dot = '.';
+			g = next;
+			part = dot + 1;
+		}
+		s = config_setting_add(g, part, type);
+		if (!s)
+			return cl_errorf(-CL_EINVAL, "override '%s': bad key", assignment);
+	}
+	int ok = CONFIG_FALSE;
+	switch (config_setting_type(s)) {
+	case CONFIG_TYPE_INT:
+		if (type == CONFIG_TYPE_INT64 && iv >= INT32_MIN && iv <= INT32_MAX)
+			ok = config_setting_set_int(s, (int)iv);
+		break;
+	case CONFIG_TYPE_INT64:
+		if (type == CONFIG_TYPE_INT64)
+			ok = config_setting_set_int64(s, iv);
+		break;
+	case CONFIG_TYPE_FLOAT:
+		if (type == CONFIG_TYPE_INT64)
+			ok = config_setting_set_float(s, (double)iv);
+		else if (type == CONFIG_TYPE_FLOAT)
+			ok = config_setting_set_float(s, dv);
+		break;
+	case CONFIG_TYPE_BOOL:
+		if (type == CONFIG_TYPE_BOOL)
+			ok = config_setting_set_bool(s, !strcmp(val, "true"));
+		break;
+	case CONFIG_TYPE_STRING:
+		ok = config_setting_set_string(s, val);
+		break;
+	default:
+		break;
+	}
+	if (ok != CONFIG_TRUE)
+		return cl_errorf(-CL_EFORMAT, "override '%s': value does not fit the key's type", assignment);
 	return 0;
 }

@@ -113,12 +113,40 @@ static void syntax_errors_and_files(void **state)
 	cl_config_destroy(NULL);
 }
 
+static void overrides(void **state)
+{
+	(void)state;
+	cl_config *c;
+	assert_int_equal(cl_config_parse(text, "cell.conf", &c), 0);
+	long long i;
+	double d;
+	const char *s;
+	assert_int_equal(cl_config_override(c, "modbus.port=1600"), 0);
+	assert_int_equal(cl_config_int(c, "modbus.port", 0, 1, 65535, &i), 0);
+	assert_int_equal(i, 1600);
+	assert_int_equal(cl_config_override(c, "camera.gain=3"), 0); /* an integer into a float key */
+	assert_int_equal(cl_config_double(c, "camera.gain", 0, 0, 10, &d), 0);
+	assert_true(d == 3);
+	assert_int_equal(cl_config_override(c, "camera.backend=\"v4l2\""), 0);
+	assert_int_equal(cl_config_string(c, "camera.backend", NULL, &s), 0);
+	assert_string_equal(s, "v4l2");
+	assert_int_equal(cl_config_override(c, "sim.fault.drop=true"), 0); /* new groups made on the way */
+	bool b = false;
+	assert_int_equal(cl_config_bool(c, "sim.fault.drop", false, &b), 0);
+	assert_true(b);
+	assert_int_equal(cl_config_override(c, "modbus.port=fast"), -CL_EFORMAT);
+	assert_int_equal(cl_config_override(c, "noequals"), -CL_EINVAL);
+	assert_int_equal(cl_config_override(c, "camera.backend.x=1"), -CL_EINVAL);
+	cl_config_destroy(c);
+}
+
 int main(void)
 {
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test(values_and_defaults),
 		cmocka_unit_test(errors_name_file_line_key),
 		cmocka_unit_test(syntax_errors_and_files),
+		cmocka_unit_test(overrides),
 	};
 	return cmocka_run_group_tests(tests, NULL, NULL);
 }

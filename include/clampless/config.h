@@ -42,6 +42,11 @@ int cl_config_enum(const cl_config *cfg, const char *key, const char *const *cho
 /* An array or list of exactly n numbers; absent leaves out unchanged and returns 0. */
 int cl_config_doubles(const cl_config *cfg, const char *key, double *out, int n);
 
+/* Override one setting from the command line: "modbus.port=1502", "camera.id=\"127.0.0.1\"" or
+ * camera.id=127.0.0.1 (a value that is not a number or true/false is a string). An existing key keeps its
+ * type (an error when the value does not fit it); a new key is created, with its groups. */
+int cl_config_override(cl_config *cfg, const char *assignment);
+
 /* Error on any member of group `section` ("" for the top level) not listed in `known` (NULL-terminated):
  * a misspelt key must not silently fall back to a default. */
 int cl_config_check_keys(const cl_config *cfg, const char *section, const char *const *known);
