@@ -126,7 +126,21 @@ install: all
 	cp -r config/. $(DESTDIR)$(SYSCONFDIR)/clampless/
 	[ ! -f config/clampless.service ] || install -m 0644 config/clampless.service $(DESTDIR)$(UNITDIR)/
 
+# ThreadSanitizer on the lock-free modules (ring buffer, pose history), built apart in build-tsan/. The tests link
+# only the objects they use, so that the rest of the tree need not build under TSan.
+TSAN_TESTS := test_ringbuf test_posesync
+TSAN_OBJ := $(patsubst %,build-tsan/%.o,src/ringbuf.c src/posesync.c src/pose.c src/error.c src/config.c src/log.c)
+.PHONY: tsan
+tsan: deps
+	@$(MAKE) --no-print-directory BUILD=build-tsan SAN=1 SANITIZERS="-fsanitize=thread -fno-omit-frame-pointer" \
+	  $(TSAN_OBJ) $(patsubst %,build-tsan/tests/%.c.o,$(TSAN_TESTS))
+	@for t in $(TSAN_TESTS); do echo "  LD    build-tsan/tests/$$t"; \
+	  $(CXX) -fsanitize=thread -pthread build-tsan/tests/$$t.c.o $(TSAN_OBJ) $(LDLIBS) \
+	    $(shell pkg-config --libs $(TEST_PKGS) 2>/dev/null) -o build-tsan/tests/$$t || exit 1; done
+	@for t in $(TSAN_TESTS); do echo "== build-tsan/tests/$$t"; \
+	  CL_RINGBUF_ITEMS=2000000 TSAN_OPTIONS="halt_on_error=1" build-tsan/tests/$$t || exit 1; done
+
 clean:
-	rm -rf build build-san build-bench
+	rm -rf build build-san build-bench build-tsan
 
 -include $(CORE_OBJ:.o=.d) $(wildcard $(BUILD)/tests/*.d $(BUILD)/tools/*/*.d $(BUILD)/src/*/*.d)

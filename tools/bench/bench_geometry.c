@@ -1,0 +1,140 @@
+/* Geometry speed on one core: undistort + triangulate a 1600-column profile (and the cell's 1200-row one),
+ * points per second, projection and undistortion per point, a profile through the ring; each against the
+ * cost of copying the same profile, measured in the same run (the machine is shared: read the ratios). */
+#include "clampless/camera_model.h"
+#include "clampless/ringbuf.h"
+#include "clampless/triangulate.h"
+
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+static double now_s(void)
+{
+	struct timespec ts;
+	clock_gettime(CLOCK_MONOTONIC, &ts);
+	return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static int cmp_d(const void *a, const void *b)
+{
+	double x = *(const double *)a, y = *(const double *)b;
+	return (x > y) - (x < y);
+}
+
+/* Median over `reps` timed batches of `inner` calls, in seconds per call. */
+#define TIME_MEDIAN(result, reps, inner, ...)                                                                  \
+	do {                                                                                                   \
+		double ts_[reps];                                                                              \
+		for (int r_ = 0; r_ < (reps); r_++) {                                                          \
+			double t0_ = now_s();                                                                  \
+			for (int i_ = 0; i_ < (inner); i_++) {                                                 \
+				__VA_ARGS__;                                                                        \
+			}                                                                                      \
+			ts_[r_] = (now_s() - t0_) / (inner);                                                   \
+		}                                                                                              \
+		qsort(ts_, (reps), sizeof(double), cmp_d);                                                     \
+		(result) = ts_[(reps) / 2];                                                                    \
+	} while (0)
+
+static volatile double sink;
+
+int main(void)
+{
+	cl_camera_model cam;
+	cl_camera_model_default_cell(&cam);
+	/* a laser plane across the image rows (line along u): one crossing per column, 1600 columns */
+	double a = 35 * M_PI / 180;
+	cl_plane pl = { .n = { 0, cos(a), sin(a) }, .d = -cos(a) * 130 };
+	cl_line_point *pts = calloc(1600, sizeof *pts);
+	cl_profile prof = { .n = 1600, .capacity = 1600, .along_rows = 0, .pts = pts };
+	for (int u = 0; u < 1600; u++) {
+		/* where this column sees the plane on a 0..40 mm ramp: cut the column's centre ray family */
+		double best = 600, bd = 1e9;
+		for (double v = 0; v < 1200; v += 0.5) {
+			double p[3];
+			if (cl_triangulate_pixel(&cam, &pl, u, v, p, NULL) == 0) {
+				double d = fabs(p[2] - 40.0 * u / 1600);
+				if (d < bd) {
+					bd = d;
+					best = v;
+				}
+			}
+		}
+		pts[u] = (cl_line_point){ .pos = (float)best, .peak = 200, .width = 3, .quality = 200,
+					  .flags = CL_LINE_FOUND };
+	}
+	cl_triangulate_params par;
+	cl_triangulate_params_default(&par);
+	cl_profile3d *out = calloc(1, cl_profile3d_size(1600));
+	out->capacity = 1600;
+	int kept = cl_triangulate_profile(&cam, &par, &pl, &prof, out);
+	if (kept < 1500) {
+		fprintf(stderr, "bench_geometry: only %d of 1600 points triangulated\n", kept);
+		return 1;
+	}
+
+	double t_copy, t_tri, t_tri0, t_proj, t_und, t_ring;
+	cl_line_point *copy = calloc(1600, sizeof *copy);
+	TIME_MEDIAN(t_copy, 21, 2000, {
+		memcpy(copy, pts, 1600 * sizeof *pts);
+		sink += copy[i_ % 1600].pos;
+	});
+	TIME_MEDIAN(t_tri, 21, 200, { sink += cl_triangulate_profile(&cam, &par, &pl, &prof, out); });
+	/* without distortion: the Newton steps' share */
+	cl_camera_model pin = cam;
+	memset(pin.dist, 0, sizeof pin.dist);
+	TIME_MEDIAN(t_tri0, 21, 200, { sink += cl_triangulate_profile(&pin, &par, &pl, &prof, out); });
+	TIME_MEDIAN(t_proj, 21, 200000, {
+		double p[3] = { 100 + (i_ & 127), 50 + (i_ & 63), 10 }, uv[2];
+		cl_camera_project(&cam, p, uv);
+		sink += uv[0];
+	});
+	TIME_MEDIAN(t_und, 21, 200000, {
+		double xy[2];
+		cl_camera_undistort(&cam, (double)(i_ % 1600), 10.5 + (i_ & 1023), xy);
+		sink += xy[0];
+	});
+	/* the cell's layout: 1200 rows */
+	cl_line_point *rows = calloc(1200, sizeof *rows);
+	cl_profile rprof = { .n = 1200, .capacity = 1200, .along_rows = 1, .pts = rows };
+	for (int v = 0; v < 1200; v++)
+		rows[v] = (cl_line_point){ .pos = 700.0f + 0.05f * v, .quality = 200, .flags = CL_LINE_FOUND };
+	double t_rows;
+	TIME_MEDIAN(t_rows, 21, 200, { sink += cl_triangulate_profile(&cam, &par, &pl, &rprof, out); });
+	/* triangulate straight into a ring slot, consume it by copying it out */
+	cl_ringbuf *rb;
+	if (cl_ringbuf_create(cl_profile3d_size(1600), 64, &rb) < 0)
+		return 1;
+	cl_profile3d *back = calloc(1, cl_profile3d_size(1600));
+	TIME_MEDIAN(t_ring, 21, 200, {
+		cl_profile3d *slot = cl_ringbuf_claim(rb);
+		slot->capacity = 1600;
+		cl_triangulate_profile(&cam, &par, &pl, &prof, slot);
+		cl_ringbuf_publish(rb);
+		const cl_profile3d *got = cl_ringbuf_peek(rb);
+		memcpy(back, got, cl_profile3d_size(got->n));
+		cl_ringbuf_release(rb);
+		sink += back->n;
+	});
+
+	printf("bench: geometry_copy_profile_1600 %.3f us\n", t_copy * 1e6);
+	printf("bench: geometry_triangulate_profile_1600 %.3f us\n", t_tri * 1e6);
+	printf("bench: geometry_triangulate_vs_copy %.1f x\n", t_tri / t_copy);
+	printf("bench: geometry_triangulate_points_per_s %.3g points/s\n", kept / t_tri);
+	printf("bench: geometry_triangulate_profile_1600_nodist %.3f us\n", t_tri0 * 1e6);
+	printf("bench: geometry_triangulate_profile_1200_rows %.3f us\n", t_rows * 1e6);
+	printf("bench: geometry_undistort_point %.1f ns\n", t_und * 1e9);
+	printf("bench: geometry_project_point %.1f ns\n", t_proj * 1e9);
+	printf("bench: geometry_triangulate_into_ring_and_out %.3f us\n", t_ring * 1e6);
+	printf("bench: geometry_frame_budget_share_100fps %.2f %%\n", t_tri / 0.01 * 100);
+	cl_ringbuf_destroy(rb);
+	free(back);
+	free(rows);
+	free(copy);
+	free(out);
+	free(pts);
+	return sink == 12345.678 ? 2 : 0;
+}
