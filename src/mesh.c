@@ -942,7 +942,8 @@ static int ply_header(const struct buf *b, struct ply *ply)
 		for (int k = 0; k < el->n_props; k++)
 			min_row += ply->fmt == PLY_ASCII ? 2 : ptype_size(el->props[k].count ? el->props[k].count
 										    : el->props[k].type);
-		if (min_row && el->count > left / min_row)
+		/* (the last ASCII row may lack its newline) */
+		if (min_row && el->count > (left + (ply->fmt == PLY_ASCII)) / min_row)
 			return cl_errorf(-CL_EFORMAT,
 					 "%s: header declares %llu '%s' elements but the file holds only %zu bytes after the "
 					 "header (truncated, or the header lies)",
@@ -1088,7 +1089,8 @@ static int ply_xyz_props(const struct ply *ply, const struct ply_elem *el, int i
 	}
 	if (found == 3 || (!required && found == 0))
 		return found == 3;
-	return cl_errorf(-CL_EFORMAT, "%s: vertex element %s %s %s: %s", ply->b->path, names[0], names[1], names[2],
+	int miss = idx[0] < 0 ? 0 : idx[1] < 0 ? 1 : 2;
+	return cl_errorf(-CL_EFORMAT, "%s: vertex element has no property '%s' (%s)", ply->b->path, names[miss],
 			 found ? "only some of the three are present" : "missing");
 }
 
