@@ -3,11 +3,33 @@
  * Pixel convention: the centre of pixel (u, v) is at (u, v), 0-based; u is the column, v the row. A line
  * position of 10.0 means the stripe's centre is on the centre of row 10, 9.5 on the border of rows 9 and 10.
  *
- * The estimator, its bias, and the rule that picks among several peaks in a column are stated with
- * cl_laserline_extract() below (filled in by the implementation). */
+ * How a column is read (docs/laserline.md has the evidence behind each choice):
+ *  1. Locate: one row-major pass over the frame keeps, per column, the brightest pixel and the brightest one
+ *     in a block of rows not next to it (blocks of 16 rows or more). No per-pixel arithmetic beyond a max.
+ *  2. Measure, in a window of +-max_half_width rows around the brightest pixel: the background is a straight
+ *     line through the mean of 3 pixels at each end of the window (the lower end alone when the two differ by
+ *     more than a gradient can explain, e.g. a reflection at one end); the stripe is the run of pixels around
+ *     the peak more than threshold_frac * peak above it. A line needs a [1 2 1]/4-smoothed peak at least
+ *     min_contrast counts above the background and a full width at half maximum in [min_width, max_width];
+ *     otherwise the column has no line (pos = NAN, no FOUND flag).
+ *  3. Estimator (params.estimator; default CL_LASERLINE_COG): centre of gravity of (intensity - background -
+ *     threshold) over that run. Measured on noise-free pixel-integrated Gaussian stripes swept over a pixel
+ *     (tools/bench/bench_laserline.c): |bias| < 0.01 px for sigma 1.0 .. 4.25 px (FWHM 2.4 .. 10 px), and it
+ *     is the most noise-robust of the six estimators offered (see the bench's rms lines). Saturated peaks
+ *     always use the centre of gravity (a clipped plateau stays symmetric); a stripe cut by the first or last
+ *     row uses a weighted least-squares Gaussian fit (log-parabola) over its visible run, flagged BORDER.
+ *  4. Several peaks (reflections on shiny parts): when the second brightest block holds a peak above the
+ *     background by at least max(min_contrast, multi_ratio * first peak), the column is scanned for every
+ *     peak (peaks closer than max_half_width rows count as one). The rule: the peak nearest to the line
+ *     predicted from the neighbours (linear interpolation between the nearest found column on the left and the
+ *     nearest unambiguous column on the right; one side when only one exists; the brightest peak when no
+ *     column is unambiguous). Such columns carry CL_LINE_MULTI and half the quality.
+ *
+ * cl_laserline_extract() allocates nothing, takes no lock and does not log: it runs on the acquisition path. */
 #ifndef CLAMPLESS_LASERLINE_H
 #define CLAMPLESS_LASERLINE_H
 
+#include <stddef.h>
 #include <stdint.h>
 
 #ifdef __cplusplus
@@ -39,6 +61,60 @@ typedef struct cl_profile {
 	int64_t t_ns;      /* frame timestamp, host CLOCK_MONOTONIC, ns */
 	cl_line_point *pts;
 } cl_profile;
+
+/* Allocate room for `capacity` entries (the camera's width, or height when scanning rows); n = 0.
+ * Returns 0, -CL_EINVAL (NULL, capacity 0) or -ENOMEM. */
+int cl_profile_init(cl_profile *p, uint32_t capacity);
+/* Free the entries; the struct is left zeroed. NULL and a zeroed profile are no-ops. */
+void cl_profile_finish(cl_profile *p);
+/* Number of entries with CL_LINE_FOUND. */
+uint32_t cl_profile_count(const cl_profile *p);
+
+/* Sub-pixel estimators, for comparison; CL_LASERLINE_COG is the default (see above). */
+enum cl_laserline_estimator {
+	CL_LASERLINE_COG = 0,     /* centre of gravity over the thresholded run */
+	CL_LASERLINE_GAUSS3,      /* 3-point Gaussian (log-parabola through the peak and its neighbours) */
+	CL_LASERLINE_PARABOLA3,   /* 3-point parabola */
+	CL_LASERLINE_GAUSSFIT,    /* weighted least-squares log-parabola over the thresholded run */
+	CL_LASERLINE_BLAIS_RIOUX, /* zero crossing of the 4th-order derivative filter (Blais & Rioux 1986) */
+	CL_LASERLINE_DOG,         /* zero crossing of the derivative-of-Gaussian matched to the width (Steger) */
+	CL_LASERLINE_N_ESTIMATORS
+};
+
+/* Name of an estimator as in the config file ("cog", "gauss3", "parabola3", "gaussfit", "blais_rioux",
+ * "dog"); "?" when out of range. */
+const char *cl_laserline_estimator_name(int estimator);
+
+typedef struct cl_laserline_params {
+	uint8_t along_rows;      /* 0: one crossing per column (default); 1: per row (a camera turned 90 deg) */
+	int estimator;           /* enum cl_laserline_estimator, default CL_LASERLINE_COG */
+	double min_contrast;     /* counts above the background for a line (smoothed peak), default 25 */
+	double threshold_frac;   /* run threshold, fraction of the peak above background, default 0.2 */
+	uint32_t max_half_width; /* window half size, rows; must hold the stripe and some background, default 16 */
+	double min_width;        /* FWHM limits, px: narrower is a noise spike, wider is not a laser; 1.2 .. 16 */
+	double max_width;
+	double multi_ratio;      /* a second peak counts when at least this fraction of the first, default 0.25 */
+	uint32_t saturation;     /* pixel value counted as clipped, default 255 */
+} cl_laserline_params;
+
+/* The defaults above. */
+cl_laserline_params cl_laserline_params_default(void);
+
+/* Read group `section` (e.g. "laserline") of a configuration, keys named as the fields above ("estimator" by
+ * name); absent keys keep the defaults, unknown keys and out-of-range values are errors naming file, line and
+ * key. `cfg` is a `cl_config *` (clampless/config.h). */
+struct cl_config;
+int cl_laserline_params_from_config(const struct cl_config *cfg, const char *section, cl_laserline_params *out);
+
+/* Check the parameters; -CL_EINVAL with the field named when one is out of range. */
+int cl_laserline_params_check(const cl_laserline_params *p);
+
+/* Extract the line from an 8-bit mono image (row-major, `stride` bytes between rows' starts). Writes
+ * out->n = width (or height when p->along_rows) entries and sets out->along_rows; out->frame_id and
+ * out->t_ns are left for the caller. Returns the number of entries with a line (>= 0), or -CL_EINVAL
+ * (NULL, zero size, stride < width, bad params) / -CL_ERANGE (out->capacity too small). */
+int cl_laserline_extract(const cl_laserline_params *p, const uint8_t *img, uint32_t width, uint32_t height,
+			 size_t stride, cl_profile *out);
 
 #ifdef __cplusplus
 }

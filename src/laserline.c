@@ -1,0 +1,650 @@
+/* Sub-pixel laser-line extraction: the rules are stated in clampless/laserline.h, the evidence in
+ * docs/laserline.md. Nothing here allocates; the per-column state lives on the stack, in strips. */
+#include "clampless/laserline.h"
+
+#include "clampless/config.h"
+#include "clampless/error.h"
+
+#include <errno.h>
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* Columns handled per pass-1 strip: 5 bytes of state each, 10 KiB of stack, and a 1600-column frame in one. */
+#define STRIP 2048
+/* Candidate peaks kept when a column is scanned for all of them. */
+#define MAX_CANDS 8
+
+static const char *const estimator_names[] = { "cog", "gauss3", "parabola3", "gaussfit", "blais_rioux", "dog",
+					       NULL };
+
+const char *cl_laserline_estimator_name(int estimator)
+{
+	if (estimator < 0 || estimator >= CL_LASERLINE_N_ESTIMATORS)
+		return "?";
+	return estimator_names[estimator];
+}
+
+int cl_profile_init(cl_profile *p, uint32_t capacity)
+{
+	if (!p)
+		return cl_errorf(-CL_EINVAL, "cl_profile_init: NULL profile");
+	memset(p, 0, sizeof *p);
+	if (capacity == 0)
+		return cl_errorf(-CL_EINVAL, "cl_profile_init: capacity 0");
+	p->pts = calloc(capacity, sizeof *p->pts);
+	if (!p->pts)
+		return cl_errorf(-ENOMEM, "cl_profile_init: %u entries: out of memory", capacity);
+	p->capacity = capacity;
+	return 0;
+}
+
+void cl_profile_finish(cl_profile *p)
+{
+	if (!p)
+		return;
+	free(p->pts);
+	memset(p, 0, sizeof *p);
+}
+
+uint32_t cl_profile_count(const cl_profile *p)
+{
+	uint32_t c = 0;
+	if (!p || !p->pts)
+		return 0;
+	for (uint32_t i = 0; i < p->n; i++)
+		c += (p->pts[i].flags & CL_LINE_FOUND) != 0;
+	return c;
+}
+
+cl_laserline_params cl_laserline_params_default(void)
+{
+	cl_laserline_params p = {
+		.along_rows = 0,
+		.estimator = CL_LASERLINE_GAUSSFIT,
+		.min_contrast = 25.0,
+		.threshold_frac = 0.2,
+		.max_half_width = 16,
+		.min_width = 1.2,
+		.max_width = 16.0,
+		.multi_ratio = 0.25,
+		.saturation = 255,
+	};
+	return p;
+}
+
+int cl_laserline_params_check(const cl_laserline_params *p)
+{
+	if (!p)
+		return cl_errorf(-CL_EINVAL, "laserline: NULL params");
+	if (p->estimator < 0 || p->estimator >= CL_LASERLINE_N_ESTIMATORS)
+		return cl_errorf(-CL_EINVAL, "laserline: estimator %d is not one of 0..%d", p->estimator,
+				 CL_LASERLINE_N_ESTIMATORS - 1);
+	if (!(p->min_contrast >= 1.0 && p->min_contrast <= 255.0))
+		return cl_errorf(-CL_EINVAL, "laserline: min_contrast %g not in [1, 255]", p->min_contrast);
+	if (!(p->threshold_frac >= 0.0 && p->threshold_frac <= 0.9))
+		return cl_errorf(-CL_EINVAL, "laserline: threshold_frac %g not in [0, 0.9]", p->threshold_frac);
+	if (p->max_half_width < 4 || p->max_half_width > 128)
+		return cl_errorf(-CL_EINVAL, "laserline: max_half_width %u not in [4, 128]", p->max_half_width);
+	if (!(p->min_width >= 0.0 && p->max_width > p->min_width && p->max_width <= 2.0 * p->max_half_width))
+		return cl_errorf(-CL_EINVAL,
+				 "laserline: min_width %g / max_width %g: need 0 <= min < max <= 2 * max_half_width",
+				 p->min_width, p->max_width);
+	if (!(p->multi_ratio > 0.0 && p->multi_ratio <= 1.0))
+		return cl_errorf(-CL_EINVAL, "laserline: multi_ratio %g not in (0, 1]", p->multi_ratio);
+	if (p->saturation < 1 || p->saturation > 255)
+		return cl_errorf(-CL_EINVAL, "laserline: saturation %u not in [1, 255]", p->saturation);
+	return 0;
+}
+
+int cl_laserline_params_from_config(const struct cl_config *cfg, const char *section, cl_laserline_params *out)
+{
+	static const char *const known[] = { "along_rows",  "estimator",  "min_contrast", "threshold_frac",
+					     "max_half_width", "min_width", "max_width",  "multi_ratio",
+					     "saturation",  NULL };
+	if (!cfg || !section || !out)
+		return cl_errorf(-CL_EINVAL, "laserline: NULL argument");
+	cl_laserline_params p = cl_laserline_params_default();
+	char key[128];
+	int rc;
+	bool b;
+	long long i;
+#define KEY(name) (snprintf(key, sizeof key, "%s%s" name, section, *section ? "." : ""), key)
+	if ((rc = cl_config_check_keys(cfg, section, known)) < 0)
+		return rc;
+	if ((rc = cl_config_bool(cfg, KEY("along_rows"), false, &b)) < 0)
+		return rc;
+	p.along_rows = b;
+	if ((rc = cl_config_enum(cfg, KEY("estimator"), estimator_names, p.estimator, &p.estimator)) < 0)
+		return rc;
+	if ((rc = cl_config_double(cfg, KEY("min_contrast"), p.min_contrast, 1, 255, &p.min_contrast)) < 0 ||
+	    (rc = cl_config_double(cfg, KEY("threshold_frac"), p.threshold_frac, 0, 0.9, &p.threshold_frac)) < 0)
+		return rc;
+	if ((rc = cl_config_int(cfg, KEY("max_half_width"), p.max_half_width, 4, 128, &i)) < 0)
+		return rc;
+	p.max_half_width = (uint32_t)i;
+	if ((rc = cl_config_double(cfg, KEY("min_width"), p.min_width, 0, 256, &p.min_width)) < 0 ||
+	    (rc = cl_config_double(cfg, KEY("max_width"), p.max_width, 0.5, 256, &p.max_width)) < 0 ||
+	    (rc = cl_config_double(cfg, KEY("multi_ratio"), p.multi_ratio, 0.01, 1, &p.multi_ratio)) < 0)
+		return rc;
+	if ((rc = cl_config_int(cfg, KEY("saturation"), p.saturation, 1, 255, &i)) < 0)
+		return rc;
+	p.saturation = (uint32_t)i;
+#undef KEY
+	if ((rc = cl_laserline_params_check(&p)) < 0)
+		return cl_errorf(rc, "%s: %s: %s", cl_config_name(cfg), section, cl_err_msg());
+	*out = p;
+	return 0;
+}
+
+/* One line of pixels across the stripe: a column (step = stride) or a row (step = 1). */
+typedef struct line1d {
+	const uint8_t *p;
+	ptrdiff_t step;
+	int n;
+} line1d;
+
+static inline int px(const line1d *L, int i)
+{
+	return L->p[(ptrdiff_t)i * L->step];
+}
+
+/* A measured peak. */
+typedef struct cand {
+	float pos, peak, width;
+	float bg;     /* background at the peak */
+	int r;        /* brightest pixel */
+	int lo, hi;   /* the run above threshold */
+	uint8_t quality, flags;
+} cand;
+
+/* Centre of gravity of (y - t) over the run. */
+static double est_cog(const double *y, int lo, int hi, double t, int base)
+{
+	double sw = 0, swi = 0;
+	for (int i = lo; i <= hi; i++) {
+		double w = y[i - base] - t;
+		if (w > 0) {
+			sw += w;
+			swi += w * i;
+		}
+	}
+	return sw > 0 ? swi / sw : NAN;
+}
+
+/* ln x for x >= 1, to ~1e-5 relative: exponent from the bits, mantissa m in [1, 2) by
+ * ln m = 2 atanh((m - 1) / (m + 1)) to t^7 (t <= 1/3). libm's log costs more than the fit. */
+static inline float fast_ln(float x)
+{
+	union {
+		float f;
+		uint32_t u;
+	} b = { x };
+	int e = (int)((b.u >> 23) & 255) - 127;
+	b.u = (b.u & 0x7fffffu) | 0x3f800000u;
+	float t = (b.f - 1.0f) / (b.f + 1.0f), t2 = t * t;
+	return (float)e * 0.69314718f + 2.0f * t * (1.0f + t2 * (1.0f / 3 + t2 * (0.2f + t2 * (1.0f / 7))));
+}
+
+/* Weighted least squares of ln y = a + b x + c x^2 over the run, weights y^2 (var ln y ~ noise^2 / y^2). */
+static double est_gaussfit(const double *y, int lo, int hi, int r, int base)
+{
+	double s[5] = { 0 }, t[3] = { 0 };
+	int m = 0;
+	for (int i = lo; i <= hi; i++) {
+		double v = y[i - base];
+		if (v <= 0.5)
+			continue;
+		double x = i - r, w = v * v, l = fast_ln((float)v), xp = 1;
+		for (int k = 0; k < 5; k++, xp *= x) {
+			s[k] += w * xp;
+			if (k < 3)
+				t[k] += w * xp * l;
+		}
+		m++;
+	}
+	if (m < 3)
+		return NAN;
+	/* normal equations [s0 s1 s2; s1 s2 s3; s2 s3 s4] (a b c) = t, by Cramer's rule */
+	double A[3][3] = { { s[0], s[1], s[2] }, { s[1], s[2], s[3] }, { s[2], s[3], s[4] } };
+	double det = A[0][0] * (A[1][1] * A[2][2] - A[1][2] * A[2][1]) -
+		     A[0][1] * (A[1][0] * A[2][2] - A[1][2] * A[2][0]) +
+		     A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0]);
+	if (fabs(det) < 1e-12)
+		return NAN;
+	double db = A[0][0] * (t[1] * A[2][2] - A[1][2] * t[2]) - t[0] * (A[1][0] * A[2][2] - A[1][2] * A[2][0]) +
+		    A[0][2] * (A[1][0] * t[2] - t[1] * A[2][0]);
+	double dc = A[0][0] * (A[1][1] * t[2] - t[1] * A[2][1]) - A[0][1] * (A[1][0] * t[2] - t[1] * A[2][0]) +
+		    t[0] * (A[1][0] * A[2][1] - A[1][1] * A[2][0]);
+	double b = db / det, c = dc / det;
+	if (!(c < 0))
+		return NAN;
+	return r - b / (2 * c);
+}
+
+/* Measure the peak whose brightest pixel lies in rows [seed_lo, seed_hi] (clipped to the line). Returns 1 and
+ * fills *c when it is a line by the rules of laserline.h, else 0 (c->bg still set). */
+static int analyse(const cl_laserline_params *P, const line1d *L, int seed_lo, int seed_hi, cand *c)
+{
+	const int n = L->n, W = (int)P->max_half_width;
+	if (seed_lo < 0)
+		seed_lo = 0;
+	if (seed_hi > n - 1)
+		seed_hi = n - 1;
+	int r = seed_lo, vmax = px(L, seed_lo);
+	for (int i = seed_lo + 1; i <= seed_hi; i++) {
+		int v = px(L, i);
+		if (v > vmax) {
+			vmax = v;
+			r = i;
+		}
+	}
+	/* a flat top (saturation): take the middle of the plateau */
+	int pe = r;
+	while (pe + 1 < n && pe - r < 2 * W && px(L, pe + 1) == vmax)
+		pe++;
+	r = (r + pe) / 2;
+	c->r = r;
+	c->bg = 0;
+	if (vmax < P->min_contrast)
+		return 0;
+
+	/* background: straight line through the means of 3 pixels at each end of the window */
+	int a0 = r - W, b0 = r + W - 2;
+	int has_a = a0 >= 0, has_b = b0 + 2 <= n - 1;
+	double ma = 0, mb = 0;
+	if (has_a)
+		ma = (px(L, a0) + px(L, a0 + 1) + px(L, a0 + 2)) / 3.0;
+	if (has_b)
+		mb = (px(L, b0) + px(L, b0 + 1) + px(L, b0 + 2)) / 3.0;
+	if (!has_a && !has_b) {
+		/* a line shorter than the window: its lowest pixel */
+		int mn = 255;
+		for (int i = 0; i < n; i++)
+			if (px(L, i) < mn)
+				mn = px(L, i);
+		ma = mb = mn;
+		has_a = has_b = 1;
+		a0 = r - W;
+		b0 = r + W - 2;
+	} else if (!has_a) {
+		ma = mb;
+	} else if (!has_b) {
+		mb = ma;
+	}
+	/* a difference beyond what ambient light does over a window (e.g. a reflection's flank at one end):
+	 * trust the lower end alone */
+	double lowv = ma < mb ? ma : mb;
+	if (fabs(ma - mb) > 8.0 + 0.15 * (vmax - lowv))
+		ma = mb = lowv;
+	double xa = a0 + 1, xb = b0 + 1; /* where the end means sit */
+	double slope = (mb - ma) / (xb - xa);
+#define BG(i) (ma + slope * ((i) - xa))
+	double bg = BG(r);
+	c->bg = (float)bg;
+	double ypk = vmax - bg;
+	/* contrast on the [1 2 1]/4 smoothed peak: a single noisy pixel does not make a line */
+	int vm = r > 0 ? px(L, r - 1) : vmax, vp = r + 1 < n ? px(L, r + 1) : vmax;
+	double cs = (vm + 2.0 * vmax + vp) / 4.0 - bg;
+	if (cs < P->min_contrast)
+		return 0;
+
+	/* the run above threshold, and the half-maximum crossings, walking out from the peak */
+	const double t = P->threshold_frac * ypk, half = 0.5 * ypk, stop = t < half ? t : half;
+	double y[2 * 128 + 3];
+	const int base = r - W - 1;
+	y[r - base] = ypk;
+	int lo = r, hi = r, border = 0;
+	double xl = NAN, xr = NAN;
+	int i;
+	for (i = r - 1; i >= r - W; i--) {
+		if (i < 0) {
+			border = 1;
+			break;
+		}
+		double v = px(L, i) - BG(i);
+		y[i - base] = v;
+		if (v > t)
+			lo = i;
+		if (isnan(xl) && v <= half)
+			xl = i + (half - v) / (y[i + 1 - base] - v);
+		if (v <= stop)
+			break;
+	}
+	if (i < r - W)
+		return 0; /* still bright at the window's end: too wide for a laser */
+	for (i = r + 1; i <= r + W; i++) {
+		if (i >= n) {
+			border = 1;
+			break;
+		}
+		double v = px(L, i) - BG(i);
+		y[i - base] = v;
+		if (v > t)
+			hi = i;
+		if (isnan(xr) && v <= half)
+			xr = i - (half - v) / (y[i - 1 - base] - v);
+		if (v <= stop)
+			break;
+	}
+	if (i > r + W)
+		return 0;
+#undef BG
+	const int saturated = vmax >= (int)P->saturation;
+	double pos = NAN;
+	if (border || saturated || P->estimator == CL_LASERLINE_COG) {
+		pos = (border && !saturated) ? est_gaussfit(y, lo, hi, r, base) : NAN;
+		if (isnan(pos))
+			pos = est_cog(y, lo, hi, t, base);
+	} else if (P->estimator == CL_LASERLINE_GAUSSFIT) {
+		pos = est_gaussfit(y, lo, hi, r, base);
+	} else {
+		/* the estimators that need r +- 3 inside the run's buffer */
+		double g[7];
+		int ok = r - 3 >= 0 && r + 3 < n;
+		for (int k = -3; ok && k <= 3; k++)
+			g[k + 3] = px(L, r + k) - (ma + slope * (r + k - xa));
+		if (ok && P->estimator == CL_LASERLINE_GAUSS3 && g[2] > 0.5 && g[4] > 0.5) {
+			double lm = log(g[2]), l0 = log(g[3]), lp = log(g[4]), den = lm - 2 * l0 + lp;
+			if (den < 0)
+				pos = r + 0.5 * (lm - lp) / den;
+		} else if (ok && P->estimator == CL_LASERLINE_PARABOLA3) {
+			double den = g[2] - 2 * g[3] + g[4];
+			if (den < 0)
+				pos = r + 0.5 * (g[2] - g[4]) / den;
+		} else if (ok && P->estimator == CL_LASERLINE_BLAIS_RIOUX) {
+			/* f(i) = y(i+1) + y(i+2) - y(i-1) - y(i-2), negated: rises through zero at the centre */
+			double fm = g[0] + g[1] - g[3] - g[4], f0 = g[1] + g[2] - g[4] - g[5],
+			       fp = g[2] + g[3] - g[5] - g[6];
+			if (fm <= 0 && f0 > 0)
+				pos = r - 1 + fm / (fm - f0);
+			else if (f0 <= 0 && fp > 0)
+				pos = r + f0 / (f0 - fp);
+		} else if (P->estimator == CL_LASERLINE_DOG && !isnan(xl) && !isnan(xr)) {
+			/* derivative of a Gaussian of the stripe's own sigma, at r-1, r, r+1; zero crossing */
+			double s = (xr - xl) / 2.3548, d[3];
+			int K = (int)ceil(3 * s);
+			for (int k = 0; k < 3; k++) {
+				int x = r - 1 + k;
+				double acc = 0;
+				for (int j = x - K; j <= x + K; j++) {
+					int jj = j < 0 ? 0 : j >= n ? n - 1 : j;
+					double tt = x - j;
+					acc += (px(L, jj) - (ma + slope * (jj - xa))) * (-tt) * exp(-tt * tt / (2 * s * s));
+				}
+				d[k] = acc; /* proportional to the smoothed signal's derivative at x */
+			}
+			if (d[0] > 0 && d[1] <= 0)
+				pos = r - 1 + d[0] / (d[0] - d[1]);
+			else if (d[1] > 0 && d[2] <= 0)
+				pos = r + d[1] / (d[1] - d[2]);
+		}
+		if (isnan(pos))
+			pos = est_cog(y, lo, hi, t, base);
+	}
+	if (isnan(pos) || pos < -0.5 || pos > n - 0.5)
+		return 0;
+
+	/* width: half-maximum crossings; a cut stripe mirrors its visible flank */
+	double width;
+	if (!isnan(xl) && !isnan(xr))
+		width = xr - xl;
+	else if (!isnan(xl))
+		width = 2 * (pos - xl);
+	else if (!isnan(xr))
+		width = 2 * (xr - pos);
+	else
+		return 0;
+	if (width < P->min_width || width > P->max_width)
+		return 0;
+
+	/* quality: contrast (full at 4x min_contrast) times symmetry, less for saturation and borders */
+	double qc = cs / (4.0 * P->min_contrast);
+	if (qc > 1)
+		qc = 1;
+	double qs = 1.0;
+	if (!isnan(xl) && !isnan(xr)) {
+		qs = 1.0 - fabs((pos - xl) - (xr - pos)) / width;
+		if (qs < 0)
+			qs = 0;
+	}
+	double q = 255.0 * qc * qs;
+	if (saturated)
+		q *= 0.75;
+	if (border)
+		q *= 0.5;
+	c->pos = (float)pos;
+	c->peak = (float)ypk;
+	c->width = (float)width;
+	c->lo = lo;
+	c->hi = hi;
+	c->flags = (uint8_t)(CL_LINE_FOUND | (saturated ? CL_LINE_SATURATED : 0) | (border ? CL_LINE_BORDER : 0));
+	c->quality = (uint8_t)(q < 1 ? 1 : q);
+	return 1;
+}
+
+/* Every peak of a line, up to MAX_CANDS, peaks closer than max_half_width counting as one. */
+static int scan_all(const cl_laserline_params *P, const line1d *L, cand *cs)
+{
+	const int n = L->n, W = (int)P->max_half_width;
+	int k = 0;
+	for (int v = 0; v < n && k < MAX_CANDS; v++) {
+		int x = px(L, v);
+		if (x < P->min_contrast || (v > 0 && px(L, v - 1) > x) || (v + 1 < n && px(L, v + 1) > x))
+			continue;
+		int a = px(L, v - W >= 0 ? v - W : 0), b = px(L, v + W < n ? v + W : n - 1);
+		if (x - (a < b ? a : b) < P->min_contrast)
+			continue;
+		cand c;
+		if (!analyse(P, L, v - W / 2, v + W / 2, &c))
+			continue;
+		if (k > 0 && abs(c.r - cs[k - 1].r) < W) {
+			if (c.peak > cs[k - 1].peak)
+				cs[k - 1] = c;
+		} else {
+			cs[k++] = c;
+		}
+		if (c.hi > v)
+			v = c.hi;
+	}
+	return k;
+}
+
+static void store(cl_line_point *pt, const cand *c, int multi)
+{
+	pt->pos = c->pos;
+	pt->peak = c->peak;
+	pt->width = c->width;
+	pt->flags = (uint8_t)(c->flags | (multi ? CL_LINE_MULTI : 0));
+	pt->quality = multi ? (uint8_t)(c->quality / 2 ? c->quality / 2 : 1) : c->quality;
+}
+
+static void store_none(cl_line_point *pt)
+{
+	pt->pos = NAN;
+	pt->peak = 0;
+	pt->width = 0;
+	pt->quality = 0;
+	pt->flags = 0;
+}
+
+/* A line given its pass-1 summary: brightest value m1 in block b1, the next in a block apart, m2 in b2. */
+static void measure(const cl_laserline_params *P, const line1d *L, int B, int m1, int b1, int m2, int b2,
+		    cl_line_point *pt)
+{
+	cand c;
+	if (m1 < P->min_contrast) {
+		store_none(pt);
+		return;
+	}
+	int ok = analyse(P, L, b1 * B, b1 * B + B - 1, &c);
+	double need = c.bg + (ok && P->multi_ratio * c.peak > P->min_contrast ? P->multi_ratio * c.peak
+									      : P->min_contrast);
+	int scan = b2 >= 0 && m2 >= need;
+	if (ok && !scan) {
+		/* a peak in a block next to the brightest one (up to 2 blocks away) escapes the block summary:
+		 * look at those rows outside the stripe's own run */
+		int a = b1 * B - B, b = b1 * B + 2 * B, mo = 0;
+		if (a < 0)
+			a = 0;
+		if (b > L->n)
+			b = L->n;
+		for (int i = a; i < c.lo - 1; i++)
+			mo = px(L, i) > mo ? px(L, i) : mo;
+		for (int i = c.hi + 2; i < b; i++)
+			mo = px(L, i) > mo ? px(L, i) : mo;
+		scan = mo >= need;
+	}
+	if (scan) {
+		cand cs[MAX_CANDS];
+		int k = scan_all(P, L, cs), best = 0;
+		for (int i = 1; i < k; i++)
+			if (cs[i].peak > cs[best].peak)
+				best = i;
+		if (k > 0)
+			store(pt, &cs[best], k > 1);
+		else
+			store_none(pt);
+		return;
+	}
+	if (ok)
+		store(pt, &c, 0);
+	else
+		store_none(pt);
+}
+
+/* Columns [u0, u0 + w) of the frame: pass 1 (row-major) and the per-column measurement. */
+static void columns(const cl_laserline_params *P, const uint8_t *img, uint32_t height, size_t stride, uint32_t u0, uint32_t w, cl_line_point *pts)
+{
+	uint8_t bm[STRIP], m1[STRIP], b1[STRIP], m2[STRIP], b2[STRIP];
+	int B = 16;
+	while ((height + (uint32_t)B - 1) / (uint32_t)B > 254)
+		B *= 2;
+	memset(m1, 0, w);
+	memset(m2, 0, w);
+	memset(b1, 0, w);
+	memset(b2, 255, w);
+	for (uint32_t r0 = 0, blk = 0; r0 < height; r0 += (uint32_t)B, blk++) {
+		uint32_t r1 = r0 + (uint32_t)B < height ? r0 + (uint32_t)B : height;
+		memcpy(bm, img + r0 * stride + u0, w);
+		for (uint32_t r = r0 + 1; r < r1; r++) {
+			const uint8_t *restrict row = img + r * stride + u0;
+			uint8_t *restrict m = bm;
+			for (uint32_t x = 0; x < w; x++)
+				m[x] = row[x] > m[x] ? row[x] : m[x];
+		}
+		/* keep the brightest block, and the brightest one not next to it */
+		const uint8_t bk = (uint8_t)blk, bprev = (uint8_t)(blk - 1);
+		for (uint32_t x = 0; x < w; x++) {
+			uint8_t v = bm[x], M1 = m1[x], B1 = b1[x], M2 = m2[x], B2 = b2[x];
+			int adj = blk > 0 && B1 == bprev;
+			int gt1 = v > M1, gt2 = v > M2;
+			m2[x] = gt1 ? (adj ? M2 : M1) : (gt2 && !adj ? v : M2);
+			b2[x] = gt1 ? (adj ? B2 : B1) : (gt2 && !adj ? bk : B2);
+			m1[x] = gt1 ? v : M1;
+			b1[x] = gt1 ? bk : B1;
+		}
+	}
+	for (uint32_t x = 0; x < w; x++) {
+		line1d L = { img + u0 + x, (ptrdiff_t)stride, (int)height };
+		/* b2 stays 255 (none) only while no second block was ever brighter than zero */
+		int nb2 = b2[x] == 255 && m2[x] == 0 ? -1 : b2[x];
+		measure(P, &L, B, m1[x], b1[x], m2[x], nb2, &pts[x]);
+	}
+}
+
+/* A line of the frame, by the same summary computed on the spot (rows are contiguous). */
+static void one_row(const cl_laserline_params *P, const uint8_t *row, uint32_t width, cl_line_point *pt)
+{
+	const int B = 16;
+	int m1 = 0, b1 = 0, m2 = 0, b2 = -1;
+	for (int blk = 0; (uint32_t)(blk * B) < width; blk++) {
+		int end = (blk + 1) * B < (int)width ? (blk + 1) * B : (int)width, v = 0;
+		for (int i = blk * B; i < end; i++)
+			v = row[i] > v ? row[i] : v;
+		int adj = blk > 0 && b1 == blk - 1;
+		if (v > m1) {
+			if (!adj) {
+				m2 = m1;
+				b2 = b1;
+			}
+			m1 = v;
+			b1 = blk;
+		} else if (v > m2 && !adj) {
+			m2 = v;
+			b2 = blk;
+		}
+	}
+	line1d L = { row, 1, (int)width };
+	measure(P, &L, B, m1, b1, m2, b2, pt);
+}
+
+/* The multi-peak rule: a MULTI entry takes the peak nearest the line predicted from its neighbours. */
+static void resolve_multi(const cl_laserline_params *P, const uint8_t *img, uint32_t n, uint32_t len,
+			  size_t stride, int along_rows, cl_line_point *pts)
+{
+	for (uint32_t i = 0; i < n; i++) {
+		if (!(pts[i].flags & CL_LINE_MULTI))
+			continue;
+		int l = (int)i - 1, r = (int)i + 1;
+		while (l >= 0 && !(pts[l].flags & CL_LINE_FOUND))
+			l--;
+		while (r < (int)n && (!(pts[r].flags & CL_LINE_FOUND) || (pts[r].flags & CL_LINE_MULTI)))
+			r++;
+		int has_l = l >= 0, has_r = r < (int)n;
+		/* the left neighbour is only a guide when it is itself unambiguous or already resolved */
+		if (!has_l && !has_r)
+			continue; /* no guide: the brightest, already stored */
+		double pred;
+		if (has_l && has_r)
+			pred = pts[l].pos + (pts[r].pos - pts[l].pos) * (double)((int)i - l) / (double)(r - l);
+		else
+			pred = has_l ? pts[l].pos : pts[r].pos;
+		line1d L = along_rows ? (line1d){ img + i * stride, 1, (int)len }
+				      : (line1d){ img + i, (ptrdiff_t)stride, (int)len };
+		cand cs[MAX_CANDS];
+		int k = scan_all(P, &L, cs), best = -1;
+		double bd = INFINITY;
+		for (int j = 0; j < k; j++) {
+			double d = fabs(cs[j].pos - pred);
+			if (d < bd) {
+				bd = d;
+				best = j;
+			}
+		}
+		if (best >= 0)
+			store(&pts[i], &cs[best], k > 1);
+	}
+}
+
+int cl_laserline_extract(const cl_laserline_params *p, const uint8_t *img, uint32_t width, uint32_t height,
+			 size_t stride, cl_profile *out)
+{
+	int rc;
+	if (!p || !img || !out)
+		return cl_errorf(-CL_EINVAL, "laserline: NULL %s", !p ? "params" : !img ? "image" : "profile");
+	if ((rc = cl_laserline_params_check(p)) < 0)
+		return rc;
+	if (width == 0 || height == 0)
+		return cl_errorf(-CL_EINVAL, "laserline: empty image %ux%u", width, height);
+	if (stride < width)
+		return cl_errorf(-CL_EINVAL, "laserline: stride %zu < width %u", stride, width);
+	uint32_t n = p->along_rows ? height : width;
+	if (!out->pts || out->capacity < n)
+		return cl_errorf(-CL_ERANGE, "laserline: profile holds %u entries, the image needs %u",
+				 out->pts ? out->capacity : 0, n);
+	out->n = n;
+	out->along_rows = p->along_rows;
+	if (p->along_rows) {
+		for (uint32_t v = 0; v < height; v++)
+			one_row(p, img + v * stride, width, &out->pts[v]);
+		resolve_multi(p, img, n, width, stride, 1, out->pts);
+	} else {
+		for (uint32_t u0 = 0; u0 < width; u0 += STRIP)
+			columns(p, img, height, stride, u0, width - u0 < STRIP ? width - u0 : STRIP,
+				out->pts + u0);
+		resolve_multi(p, img, n, height, stride, 0, out->pts);
+	}
+	return (int)cl_profile_count(out);
+}
