@@ -4,5 +4,6 @@
 #define CLAMPLESSCTL_COMMANDS_H
 
 int cmd_version(int argc, char **argv);
+int cmd_extract(int argc, char **argv);
 
 #endif

@@ -14,6 +14,7 @@ struct command {
 
 static const struct command commands[] = {
 	{ "version", cmd_version, "print the version and the backends built in" },
+	{ "extract", cmd_extract, "find the laser line in a PGM/PNG image, write CSV" },
 };
 
 static void usage(FILE *f)
