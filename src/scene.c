@@ -391,6 +391,35 @@ err:
 	return ret;
 }
 
+int cl_scene_load_model(cl_scene *s, const char *name, const char *path)
+{
+	if (!s || !path)
+		return cl_errorf(-CL_EINVAL, "cl_scene_load_model: NULL argument");
+	char base[CL_SCENE_NAME_MAX];
+	if (!name) {
+		const char *b = strrchr(path, '/');
+		b = b ? b + 1 : path;
+		size_t len = strcspn(b, ".");
+		if (len >= sizeof base)
+			return cl_errorf(-CL_EINVAL, "%s: file name too long for a model name", path);
+		memcpy(base, b, len);
+		base[len] = 0;
+		name = base;
+	}
+	cl_mesh m;
+	int r = cl_mesh_read(path, &m);
+	if (r < 0)
+		return r;
+	r = cl_scene_add_model(s, name, &m);
+	cl_mesh_finish(&m);
+	if (r < 0 && !strstr(cl_err_msg(), path)) {
+		char msg[512];
+		snprintf(msg, sizeof msg, "%s", cl_err_msg());
+		cl_errorf(r, "%s: %s", path, msg);
+	}
+	return r;
+}
+
 int cl_scene_model_index(const cl_scene *s, const char *name)
 {
 	if (!s || !name)
