@@ -15,6 +15,7 @@
 #include "clampless/log.h"
 
 #include <arpa/inet.h>
+#include <sched.h>
 #include <stdio.h>
 
 static int cmp_i64(const void *a, const void *b)
@@ -159,6 +160,22 @@ static int rate_holds(cl_cell_io *io, double hz, int duration_ms, double *achiev
 	return errors == 0 && *missed <= 0.01;
 }
 
+static double rate_ladder(cl_cell_io *io)
+{
+	static const double rates[] = { 250, 500, 1000, 2000, 4000, 8000, 16000 };
+	double best = 0;
+	for (size_t i = 0; i < sizeof rates / sizeof rates[0]; i++) {
+		double got, missed, late;
+		int ok = rate_holds(io, rates[i], 1000, &got, &missed, &late);
+		printf("  poll at %5.0f Hz: achieved %7.1f Hz, %.2f %% slots missed, p99 start %6.1f us late: %s\n",
+		       rates[i], got, 100.0 * missed, late, ok ? "holds" : "does not hold");
+		if (!ok)
+			break;
+		best = rates[i];
+	}
+	return best;
+}
+
 int main(void)
 {
 	cl_log_set_level(CL_LOG_ERR);
@@ -211,18 +228,13 @@ int main(void)
 	}
 	printf("bench: cell_io_poll_back_to_back %.0f Hz\n", k / ((double)(now_ns() - t0) / 1e9));
 
-	static const double rates[] = { 250, 500, 1000, 2000, 4000, 8000, 16000 };
-	double best = 0;
-	for (size_t i = 0; i < sizeof rates / sizeof rates[0]; i++) {
-		double got, missed, late;
-		int ok = rate_holds(io, rates[i], 1000, &got, &missed, &late);
-		printf("  poll at %5.0f Hz: achieved %7.1f Hz, %.2f %% slots missed, p99 start %6.1f us late: %s\n",
-		       rates[i], got, 100.0 * missed, late, ok ? "holds" : "does not hold");
-		if (!ok)
-			break;
-		best = rates[i];
-	}
-	printf("bench: cell_io_poll_rate_that_holds %.0f Hz\n", best);
+	printf("bench: cell_io_poll_rate_that_holds %.0f Hz\n", rate_ladder(io));
+	/* the same with the polling thread at real-time priority (as root), as a cell PC would run it */
+	struct sched_param sp = { .sched_priority = 10 };
+	if (pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp) == 0)
+		printf("bench: cell_io_poll_rate_that_holds_fifo %.0f Hz\n", rate_ladder(io));
+	else
+		printf("  (SCHED_FIFO not allowed: no real-time figure)\n");
 	cl_cell_io_close(io);
 	cl_config_destroy(cfg);
 	cellmap_server_stop(srv);
