@@ -90,53 +90,77 @@ int cl_triangulate_profile(const cl_camera_model *cam, const cl_triangulate_para
 				 in->n, out->capacity);
 	if (in->n > 65536)
 		return cl_errorf(-CL_ERANGE, "triangulate: profile of %u entries: the column index is 16 bits", in->n);
+	const cl_undistort_map *map = params->map;
+	if (map) {
+		const cl_camera_model *mc = cl_undistort_map_camera(map);
+		if (mc->fx != cam->fx || mc->fy != cam->fy || mc->cx != cam->cx || mc->cy != cam->cy ||
+		    mc->width != cam->width || mc->height != cam->height || memcmp(mc->dist, cam->dist, sizeof cam->dist))
+			return cl_errorf(-CL_EINVAL, "triangulate: the undistortion map was built for other intrinsics");
+	}
 	out->frame_id = in->frame_id;
 	out->t_ns = in->t_ns;
 	out->n_in = in->n;
 	out->laser_P = *laser_P;
-	memset(&out->dropped, 0, sizeof out->dropped);
 	double n_c[3], d_c;
 	plane_in_camera(cam, laser_P, n_c, &d_c);
-	double sin_min = sin(params->min_angle_deg * (M_PI / 180));
+	double sin_min = sin(params->min_angle_deg * (M_PI / 180)), sin2_min = sin_min * sin_min;
 	/* Below twice the limit the depth error grows as 1 / sin: the quality says so. */
 	double sin_full = sin(fmin(2 * params->min_angle_deg, 90.0) * (M_PI / 180));
-	double inv_full = sin_full > 0 ? 1 / sin_full : 0;
-	const double *lo = params->ws_min, *hi = params->ws_max;
+	double sin2_full = sin_full * sin_full, inv_full = sin_full > 0 ? 1 / sin_full : 0;
+	/* Local copies: the uint8_t stores below may alias anything, which would make the compiler reload every
+	 * value reached through a pointer on each point. */
+	double lo[3], hi[3], R[9], T[3];
+	memcpy(lo, params->ws_min, sizeof lo);
+	memcpy(hi, params->ws_max, sizeof hi);
+	memcpy(R, cam->T_P_C.r, sizeof R);
+	memcpy(T, cam->T_P_C.t, sizeof T);
+	const cl_line_point *src = in->pts;
+	cl_point3 *dst = out->pts;
+	const uint32_t n_in = in->n;
+	const int along_rows = in->along_rows;
+	const uint8_t min_q = params->min_quality;
+	cl_tri_counts drop = { 0 };
 	uint32_t k = 0;
-	for (uint32_t i = 0; i < in->n; i++) {
-		const cl_line_point *lp = &in->pts[i];
-		if (!(lp->flags & CL_LINE_FOUND) || lp->quality < params->min_quality) {
-			out->dropped.no_line++;
+	for (uint32_t i = 0; i < n_in; i++) {
+		const cl_line_point *lp = &src[i];
+		if (!(lp->flags & CL_LINE_FOUND) || lp->quality < min_q) {
+			drop.no_line++;
 			continue;
 		}
 		double u = (double)i, v = lp->pos;
-		if (in->along_rows) {
+		if (along_rows) {
 			u = lp->pos;
 			v = (double)i;
 		}
-		double xy[2], p[3], sa;
-		if (!isfinite(lp->pos) || cl_camera_undistort(cam, u, v, xy) < 0) {
-			out->dropped.invalid++;
+		double xy[2];
+		if (!isfinite(lp->pos) ||
+		    (map ? cl_undistort_map_lookup(map, u, v, xy) : cl_camera_undistort(cam, u, v, xy)) < 0) {
+			drop.invalid++;
 			continue;
 		}
-		if (cut(cam, n_c, d_c, xy[0], xy[1], p, &sa) < 0 || sa < sin_min) {
-			out->dropped.grazing++;
+		/* ray (x, y, 1) in C; angle test squared, so no root or division unless the point is kept */
+		double x = xy[0], y = xy[1], r2 = x * x + y * y + 1;
+		double den = n_c[0] * x + n_c[1] * y + n_c[2];
+		/* in front of the camera (s = -d_c / den > 0) and not grazing, tested before dividing */
+		if (!(d_c * den < 0) || den * den < sin2_min * r2) {
+			drop.grazing++;
 			continue;
 		}
-		if (!(p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1] && p[2] >= lo[2] &&
-		      p[2] <= hi[2])) {
-			out->dropped.outside++;
+		double s = -d_c / den;
+		double p0 = s * (R[0] * x + R[1] * y + R[2]) + T[0];
+		double p1 = s * (R[3] * x + R[4] * y + R[5]) + T[1];
+		double p2 = s * (R[6] * x + R[7] * y + R[8]) + T[2];
+		if (!(p0 >= lo[0] && p0 <= hi[0] && p1 >= lo[1] && p1 <= hi[1] && p2 >= lo[2] && p2 <= hi[2])) {
+			drop.outside++;
 			continue;
 		}
-		double qs = sa * inv_full;
-		cl_point3 *o = &out->pts[k++];
-		o->x = (float)p[0];
-		o->y = (float)p[1];
-		o->z = (float)p[2];
-		o->col = (uint16_t)i;
-		o->quality = qs >= 1 || inv_full == 0 ? lp->quality : (uint8_t)(lp->quality * qs + 0.5);
-		o->flags = lp->flags;
+		uint8_t q = lp->quality;
+		if (den * den < sin2_full * r2)
+			q = (uint8_t)(q * (fabs(den) / sqrt(r2)) * inv_full + 0.5);
+		dst[k++] = (cl_point3){ .x = (float)p0, .y = (float)p1, .z = (float)p2, .col = (uint16_t)i,
+					.quality = q, .flags = lp->flags };
 	}
+	out->dropped = drop;
 	out->n = k;
 	return (int)k;
 }

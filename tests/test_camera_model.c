@@ -8,6 +8,7 @@
 #include "clampless/error.h"
 
 #include <math.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define assert_near(a, b, tol) assert_true(fabs((double)(a) - (double)(b)) <= (tol))
@@ -137,6 +138,56 @@ static void check_rejects_bad_models(void **state)
 	assert_true(cl_camera_model_check(NULL, "cam.yml") < 0);
 }
 
+static void undistort_map_matches_newton(void **state)
+{
+	(void)state;
+	cl_camera_model m;
+	cl_camera_model_default_cell(&m);
+	cl_camera_model w = m;
+	double k[8] = { -0.28, 0.09, 1e-3, -6e-4, -0.01, 0, 0, 0 };
+	memcpy(w.dist, k, sizeof k);
+	w.fx = w.fy = 1200;
+	const cl_camera_model *ms[2] = { &m, &w };
+	unsigned seed = 3;
+	for (int c = 0; c < 2; c++) {
+		cl_undistort_map *map;
+		assert_int_equal(cl_undistort_map_create(ms[c], &map), 0);
+		print_message("lens %d: grid step %u px, build error %.2g px\n", c, cl_undistort_map_step(map),
+			      cl_undistort_map_max_err_px(map));
+		assert_true(cl_undistort_map_max_err_px(map) < 1e-4);
+		double worst = 0;
+		for (int i = 0; i < 20000; i++) {
+			double u = 1599.0 * rand_r(&seed) / RAND_MAX, v = 1199.0 * rand_r(&seed) / RAND_MAX;
+			if (i < 4) { /* the corners */
+				u = (i & 1) ? 1599 : 0;
+				v = (i & 2) ? 1199 : 0;
+			}
+			double a[2], b[2];
+			assert_int_equal(cl_camera_undistort(ms[c], u, v, a), 0);
+			assert_int_equal(cl_undistort_map_lookup(map, u, v, b), 0);
+			worst = fmax(worst, fmax(fabs(a[0] - b[0]) * ms[c]->fx, fabs(a[1] - b[1]) * ms[c]->fy));
+		}
+		assert_true(worst < 1e-4);
+		/* outside the image: Newton, exactly */
+		double a[2], b[2];
+		assert_int_equal(cl_camera_undistort(ms[c], -3.5, 1250, a), 0);
+		assert_int_equal(cl_undistort_map_lookup(map, -3.5, 1250, b), 0);
+		assert_true(a[0] == b[0] && a[1] == b[1]);
+		assert_int_equal(cl_undistort_map_lookup(map, NAN, 3, b), -CL_ERANGE);
+		assert_int_equal(cl_undistort_map_camera(map)->fx, ms[c]->fx);
+		cl_undistort_map_destroy(map);
+	}
+	cl_undistort_map_destroy(NULL);
+	/* a lens whose polynomial folds over inside the image: refused, naming the coefficients */
+	cl_camera_model f = m;
+	f.dist[0] = 3.0;
+	f.dist[1] = -400.0;
+	cl_undistort_map *map;
+	assert_true(cl_undistort_map_create(&f, &map) < 0);
+	assert_null(map);
+	assert_non_null(strstr(cl_err_msg(), "distortion_coefficients"));
+}
+
 int main(void)
 {
 	const struct CMUnitTest tests[] = {
@@ -144,6 +195,7 @@ int main(void)
 		cmocka_unit_test(undistort_inverts_distort),
 		cmocka_unit_test(project_then_ray_round_trip),
 		cmocka_unit_test(check_rejects_bad_models),
+		cmocka_unit_test(undistort_map_matches_newton),
 	};
 	return cmocka_run_group_tests(tests, NULL, NULL);
 }

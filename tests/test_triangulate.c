@@ -128,6 +128,26 @@ static void round_trip_along_rows(void **state)
 	}
 	assert_true(worst < 1e-3);
 
+	/* the same through the precomputed undistortion */
+	cl_undistort_map *map;
+	assert_int_equal(cl_undistort_map_create(&cam, &map), 0);
+	par.map = map;
+	assert_int_equal(cl_triangulate_profile(&cam, &par, &pl, &prof, out), n_found);
+	worst = 0;
+	for (int i = 0; i < n_found; i++) {
+		const cl_point3 *p = &out->pts[i];
+		const double *t = truth[p->col];
+		worst = fmax(worst, sqrt(pow(p->x - t[0], 2) + pow(p->y - t[1], 2) + pow(p->z - t[2], 2)));
+	}
+	assert_true(worst < 1e-3);
+	/* a map of other intrinsics is refused */
+	cl_camera_model other = cam;
+	other.dist[0] = -0.061;
+	assert_int_equal(cl_triangulate_profile(&other, &par, &pl, &prof, out), -CL_EINVAL);
+	assert_non_null(strstr(cl_err_msg(), "undistortion map"));
+	cl_undistort_map_destroy(map);
+	par.map = NULL;
+
 	/* the single-pixel call, in double precision, is exact to far better */
 	int v = 600;
 	double X[3], uv[2], p[3], sa;

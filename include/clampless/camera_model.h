@@ -62,6 +62,26 @@ int cl_camera_ray_c(const cl_camera_model *m, double u, double v, double dir_C[3
 /* Pixel -> its ray in P: origin (the camera centre, T_P_C's translation) and unit direction. Same returns. */
 int cl_camera_ray(const cl_camera_model *m, double u, double v, double origin_P[3], double dir_P[3]);
 
+/* A precomputed undistortion for the hot path: the correction (undistorted - distorted normalised coordinates)
+ * on a grid of nodes every `step` pixels over the image, bilinearly interpolated. The interpolation error goes
+ * with step^2: the step is the power of two from 16 down to 2 px predicted from the 16 px grid's error to stay
+ * below 0.5e-4 px, halved until the error, checked against cl_camera_undistort() at every cell's centre and
+ * edge midpoints, is below 1e-4 px. The cell's lens gets a 4 px grid (1 MB, 2e-5 px = 0.005 um on the pallet).
+ * A lens that even a 2 px grid cannot follow (strong wide-angle distortion) gets a 4 px grid as the first guess
+ * and one Newton step after it. Building takes a few ms to ~100 ms.
+ * The map copies the intrinsics it was built from: rebuild it when they change. */
+typedef struct cl_undistort_map cl_undistort_map;
+
+int cl_undistort_map_create(const cl_camera_model *m, cl_undistort_map **out);
+void cl_undistort_map_destroy(cl_undistort_map *map);
+/* As cl_camera_undistort(); pixels outside [0, width-1] x [0, height-1] go through Newton. */
+int cl_undistort_map_lookup(const cl_undistort_map *map, double u, double v, double xy[2]);
+/* The grid step (px) chosen and the largest interpolation error seen when building (px). */
+uint32_t cl_undistort_map_step(const cl_undistort_map *map);
+/* The model it was built from (a copy owned by the map). */
+const cl_camera_model *cl_undistort_map_camera(const cl_undistort_map *map);
+double cl_undistort_map_max_err_px(const cl_undistort_map *map);
+
 #ifdef __cplusplus
 }
 #endif
