@@ -57,6 +57,23 @@ static int read_file(const char *path, std::vector<uint8_t> &buf)
 	return 0;
 }
 
+static uint32_t be32(const uint8_t *p)
+{
+	return (uint32_t)p[0] << 24 | (uint32_t)p[1] << 16 | (uint32_t)p[2] << 8 | p[3];
+}
+
+/* CRC-32 (ISO 3309, as PNG uses it), bitwise: a file is read once */
+static uint32_t crc32_of(const uint8_t *p, size_t n)
+{
+	uint32_t c = 0xffffffffu;
+	for (size_t i = 0; i < n; i++) {
+		c ^= p[i];
+		for (int k = 0; k < 8; k++)
+			c = (c >> 1) ^ (0xedb88320u & (0u - (c & 1)));
+	}
+	return ~c;
+}
+
 static int check_png(const char *path, const std::vector<uint8_t> &b)
 {
 	/* PNG spec (ISO/IEC 15948) 5.2-5.3, 11.2.2: signature, then IHDR: width, height, bit depth, colour type */
@@ -71,8 +88,24 @@ static int check_png(const char *path, const std::vector<uint8_t> &b)
 	}
 	if (depth == 16)
 		return cl_errorf(-CL_EUNSUPPORTED, "%s: 16-bit image; an 8-bit mono image is expected", path);
-	if (b.size() < 45 || memcmp(&b[b.size() - 8], "IEND", 4) != 0)
-		return cl_errorf(-CL_EFORMAT, "%s: truncated PNG (it does not end with an IEND chunk)", path);
+	/* walk the chunks (length, type, data, CRC-32 of type and data; 5.3): a cut file or a flipped byte is
+	 * caught here, with its place, rather than by libpng, which would print to stderr */
+	size_t at = 8;
+	for (;;) {
+		if (at + 12 > b.size())
+			return cl_errorf(-CL_EFORMAT, "%s: truncated PNG (chunk at byte %zu cut short)", path, at);
+		uint32_t len = be32(&b[at]);
+		if (len > b.size() - at - 12)
+			return cl_errorf(-CL_EFORMAT, "%s: truncated PNG (chunk %.4s at byte %zu needs %u bytes)", path,
+					 (const char *)&b[at + 4], at, len);
+		if (crc32_of(&b[at + 4], 4 + (size_t)len) != be32(&b[at + 8 + len]))
+			return cl_errorf(-CL_EFORMAT, "%s: corrupt PNG (CRC error in chunk %.4s at byte %zu)", path,
+					 (const char *)&b[at + 4], at);
+		bool end = memcmp(&b[at + 4], "IEND", 4) == 0;
+		at += 12 + (size_t)len;
+		if (end)
+			break;
+	}
 	return 0;
 }
 

@@ -9,62 +9,9 @@
 #include <stdlib.h>
 #include <string.h>
 
-static uint64_t splitmix64(uint64_t *x)
-{
-	uint64_t z = (*x += 0x9e3779b97f4a7c15ull);
-	z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ull;
-	z = (z ^ (z >> 27)) * 0x94d049bb133111ebull;
-	return z ^ (z >> 31);
-}
-
-void cl_rng_seed(cl_rng *rng, uint64_t seed)
-{
-	uint64_t x = seed;
-	for (int i = 0; i < 4; i++)
-		rng->s[i] = splitmix64(&x);
-	rng->has_spare = 0;
-	rng->spare = 0;
-}
-
-static inline uint64_t rotl(uint64_t x, int k)
-{
-	return (x << k) | (x >> (64 - k));
-}
-
-uint64_t cl_rng_next(cl_rng *rng)
-{
-	uint64_t *s = rng->s;
-	uint64_t result = rotl(s[1] * 5, 7) * 9, t = s[1] << 17;
-	s[2] ^= s[0];
-	s[3] ^= s[1];
-	s[1] ^= s[2];
-	s[0] ^= s[3];
-	s[2] ^= t;
-	s[3] = rotl(s[3], 45);
-	return result;
-}
-
-double cl_rng_uniform(cl_rng *rng)
-{
-	return (double)(cl_rng_next(rng) >> 11) * 0x1.0p-53;
-}
-
 double cl_rng_normal(cl_rng *rng)
 {
-	if (rng->has_spare) {
-		rng->has_spare = 0;
-		return rng->spare;
-	}
-	double x, y, s;
-	do {
-		x = 2 * cl_rng_uniform(rng) - 1;
-		y = 2 * cl_rng_uniform(rng) - 1;
-		s = x * x + y * y;
-	} while (s >= 1 || s == 0);
-	double f = sqrt(-2 * log(s) / s);
-	rng->spare = y * f;
-	rng->has_spare = 1;
-	return x * f;
+	return cl_rng_gauss(rng);
 }
 
 void cl_stripe_add_gaussian(float *line, ptrdiff_t step, uint32_t n, double centre, double sigma, double peak)

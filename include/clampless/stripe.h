@@ -6,9 +6,11 @@
  * mean over the pixel's extent [i - 0.5, i + 0.5] (a sensor integrates over its pixel), so the rendered
  * stripe's true centre is exactly c and its FWHM 2.3548 s (less a hair for the integration when s < 1).
  *
- * Deterministic: the same spec and seed give the same bytes on every machine (own RNG, xoshiro256**). */
+ * Deterministic: the same spec and seed give the same bytes on every machine (cl_rng, xoshiro256**). */
 #ifndef CLAMPLESS_STRIPE_H
 #define CLAMPLESS_STRIPE_H
+
+#include "clampless/sample.h"
 
 #include <stddef.h>
 #include <stdint.h>
@@ -17,17 +19,9 @@
 extern "C" {
 #endif
 
-/* A small seeded generator: xoshiro256** seeded through splitmix64. */
-typedef struct cl_rng {
-	uint64_t s[4];
-	double spare;
-	int has_spare;
-} cl_rng;
-
-void cl_rng_seed(cl_rng *rng, uint64_t seed);
-uint64_t cl_rng_next(cl_rng *rng);
-double cl_rng_uniform(cl_rng *rng); /* [0, 1) */
-double cl_rng_normal(cl_rng *rng);  /* mean 0, sigma 1 (Marsaglia polar) */
+/* The random generator is sample.h's cl_rng (xoshiro256**, seeded through splitmix64): one generator for
+ * the whole project. cl_rng_normal() is the name the renderers use for its standard normal (cl_rng_gauss). */
+double cl_rng_normal(cl_rng *rng); /* mean 0, sigma 1 */
 
 /* --- primitives (what the cell simulator's renderer reuses) --------------------------------------------- */
 
