@@ -126,7 +126,7 @@ static void curved_line_and_ambient_gradient(void **state)
 	s.ambient_gu = 0.12; /* 5 .. 82 counts across */
 	s.ambient_gv = 0.05; /* and 24 more down */
 	s.noise_sigma = 2;
-	s.shot_gain = 0.2;
+	s.shot_gain = 0.05; /* ~20 electrons a count: shot noise sigma 3.5 at the peak */
 	frame f;
 	frame_render(&f, &s, 640);
 	cl_laserline_params p = cl_laserline_params_default();
