@@ -1,0 +1,147 @@
+/* cellsim's camera: a GigE Vision device on loopback (Aravis' fake camera) whose frames are rendered laser lines.
+ *
+ * The fake camera's own thread calls fill() for every frame, after stamping the buffer with the time it starts
+ * filling (CLOCK_REALTIME in Aravis 0.8): the frame shows the laser where the simulated robot held it at that
+ * instant. Rendering takes a few ms (render.h), well inside the default 50 fps frame period. */
+#include "sim.h"
+
+#include "clampless/error.h"
+#include "clampless/log.h"
+
+#include <arv.h>
+#include <math.h>
+#include <string.h>
+#include <time.h>
+
+static struct {
+	ArvGvFakeCamera *gv;
+	cl_renderer *renderer;
+	int scene_version;
+	double packet_loss;
+	pthread_mutex_t lock; /* start/stop from the control and Modbus threads */
+} cam = { .scene_version = -1, .lock = PTHREAD_MUTEX_INITIALIZER };
+
+static double clock_s(clockid_t id)
+{
+	struct timespec ts;
+	clock_gettime(id, &ts);
+	return ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+/* The buffer's timestamp on our CLOCK_MONOTONIC: Aravis stamps real time; accept a monotonic stamp too. */
+static double frame_time_mono(ArvBuffer *buffer)
+{
+	double mono = clock_s(CLOCK_MONOTONIC), real = clock_s(CLOCK_REALTIME);
+	double ts = (double)arv_buffer_get_timestamp(buffer) * 1e-9;
+	if (fabs(ts - real) < 10)
+		return mono - (real - ts);
+	if (fabs(ts - mono) < 10)
+		return ts;
+	return mono;
+}
+
+static void fill(ArvBuffer *buffer, void *data, guint32 exposure_us, guint32 gain, ArvPixelFormat fmt)
+{
+	(void)exposure_us;
+	(void)gain;
+	struct sim *s = data;
+	size_t size = 0;
+	uint8_t *img = (uint8_t *)arv_buffer_get_data(buffer, &size);
+	gint w = arv_buffer_get_image_width(buffer), h = arv_buffer_get_image_height(buffer);
+	double t_frame = frame_time_mono(buffer) - s->t0_mono, t_start = clock_s(CLOCK_MONOTONIC);
+	atomic_fetch_add(&s->frames, 1);
+	const cl_camera_model *cm = cl_renderer_camera(cam.renderer);
+	if (!img || fmt != ARV_PIXEL_FORMAT_MONO_8 || w != (gint)cm->width || h != (gint)cm->height ||
+	    size < (size_t)w * (size_t)h) {
+		/* a region or format the simulated sensor does not render: a black frame, never garbage */
+		if (img)
+			memset(img, 0, size);
+		return;
+	}
+	pthread_mutex_lock(&s->lock);
+	int v = atomic_load(&s->scene_version);
+	if (v != cam.scene_version) {
+		if (cl_renderer_set_scene(cam.renderer, s->scene) < 0)
+			cl_err("cellsim: camera: %s", cl_err_msg());
+		cam.scene_version = v;
+	}
+	cl_tf T_W_T = sim_pose_at(s, t_frame);
+	bool laser = s->coils[CL_COIL_LASER] || s->cfg.laser_always_on;
+	cl_tf T_P_L = cl_render_laser_pose(&s->geo.T_W_P, &T_W_T, &s->geo.T_T_L);
+	pthread_mutex_unlock(&s->lock);
+	uint64_t n = atomic_load(&s->frames);
+	cl_renderer_render(cam.renderer, laser ? &T_P_L : NULL, n, img, (size_t)w, NULL);
+	if (laser)
+		atomic_fetch_add(&s->frames_laser, 1);
+	double ms = (clock_s(CLOCK_MONOTONIC) - t_start) * 1e3;
+	pthread_mutex_lock(&s->lock);
+	s->render_ms_sum += ms;
+	if (ms > s->render_ms_max)
+		s->render_ms_max = ms;
+	pthread_mutex_unlock(&s->lock);
+	if (ms > 1e3 / s->cfg.fps)
+		atomic_fetch_add(&s->frames_late, 1);
+}
+
+int camera_start(struct sim *s)
+{
+	pthread_mutex_lock(&cam.lock);
+	int r = 0;
+	if (cam.gv)
+		goto out;
+	if (!cam.renderer && (r = cl_renderer_create(&s->cam, &s->render, &cam.renderer)) < 0)
+		goto out;
+	cam.scene_version = -1;
+	cam.gv = arv_gv_fake_camera_new(s->cfg.address, s->cfg.serial);
+	if (!cam.gv || !arv_gv_fake_camera_is_running(cam.gv)) {
+		if (cam.gv)
+			g_object_unref(cam.gv);
+		cam.gv = NULL;
+		r = cl_errorf(-CL_EIO, "cellsim: the GigE Vision fake camera did not start on %s (port 3956 taken?)",
+			      s->cfg.address);
+		goto out;
+	}
+	ArvFakeCamera *fc = arv_gv_fake_camera_get_fake_camera(cam.gv);
+	arv_fake_camera_write_register(fc, ARV_FAKE_CAMERA_REGISTER_WIDTH, s->cam.width);
+	arv_fake_camera_write_register(fc, ARV_FAKE_CAMERA_REGISTER_HEIGHT, s->cam.height);
+	arv_fake_camera_write_register(fc, ARV_FAKE_CAMERA_REGISTER_PIXEL_FORMAT, ARV_PIXEL_FORMAT_MONO_8);
+	arv_fake_camera_write_register(fc, ARV_FAKE_CAMERA_REGISTER_ACQUISITION_FRAME_PERIOD_US,
+				       (guint32)lround(1e6 / s->cfg.fps));
+	arv_fake_camera_set_fill_pattern(fc, fill, s);
+	cam.packet_loss = s->cfg.packet_loss;
+	g_object_set(cam.gv, "gvsp-lost-ratio", cam.packet_loss, NULL);
+	atomic_store(&s->camera_running, 1);
+	cl_info("cellsim: camera %s on %s, %ux%u Mono8, %.1f fps, packet loss %g", s->cfg.serial, s->cfg.address,
+		s->cam.width, s->cam.height, s->cfg.fps, cam.packet_loss);
+out:
+	pthread_mutex_unlock(&cam.lock);
+	return r;
+}
+
+void camera_stop(struct sim *s)
+{
+	pthread_mutex_lock(&cam.lock);
+	if (cam.gv) {
+		g_object_unref(cam.gv); /* joins the fake camera's threads and closes its sockets */
+		cam.gv = NULL;
+		cl_warn("cellsim: camera stopped");
+	}
+	atomic_store(&s->camera_running, 0);
+	pthread_mutex_unlock(&cam.lock);
+}
+
+void camera_set_packet_loss(struct sim *s, double ratio)
+{
+	pthread_mutex_lock(&cam.lock);
+	s->cfg.packet_loss = ratio;
+	cam.packet_loss = ratio;
+	if (cam.gv)
+		g_object_set(cam.gv, "gvsp-lost-ratio", ratio, NULL);
+	pthread_mutex_unlock(&cam.lock);
+}
+
+void camera_shutdown(void)
+{
+	cl_renderer_destroy(cam.renderer);
+	cam.renderer = NULL;
+}
