@@ -11,7 +11,7 @@ static const struct cl_camera_ops *const backends[] = {
 #ifdef HAVE_ARAVIS
 	&cl_camera_aravis_ops,
 #endif
-	NULL, /* V4L2 comes next */
+	&cl_camera_v4l2_ops,
 };
 #define N_BACKENDS (sizeof backends / sizeof backends[0])
 
@@ -21,7 +21,7 @@ const char *cl_camera_backends(void)
 #ifdef HAVE_ARAVIS
 	       "aravis "
 #endif
-	       "";
+	       "v4l2";
 }
 
 int cl_camera_open(const char *backend, const cl_config *cfg, const char *section, cl_camera **out)

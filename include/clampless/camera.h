@@ -169,6 +169,21 @@ typedef struct cl_frame_counter {
 } cl_frame_counter;
 uint64_t cl_frame_counter_next(cl_frame_counter *c, uint64_t raw, unsigned bits, int skip_zero, int64_t *gap);
 
+/* ---- the V4L2 backend's system-call seam ----
+ * The V4L2 driver makes every call to the device through this table, so a test can put a fake device behind
+ * it (this kernel has no video devices). A camera takes the table current at its open() and keeps it. NULL
+ * restores the real libc calls. Not for the acquisition path: set it before opening. */
+struct pollfd;
+struct cl_v4l2_sys {
+	int (*open)(const char *path, int flags);
+	int (*close)(int fd);
+	int (*ioctl)(int fd, unsigned long request, void *arg);
+	void *(*mmap)(void *addr, size_t length, int prot, int flags, int fd, long offset);
+	int (*munmap)(void *addr, size_t length);
+	int (*poll)(struct pollfd *fds, unsigned long nfds, int timeout_ms);
+};
+void cl_camera_v4l2_set_sys(const struct cl_v4l2_sys *sys);
+
 #ifdef __cplusplus
 }
 #endif
