@@ -95,6 +95,8 @@ $(BUILD)/bench/%: $(BUILD)/tools/bench/%.cpp.o $(LIB)
 	@echo "  LD    $@"
 	$(Q)$(CXX) $(LDFLAGS) $^ $(LDLIBS) -o $@
 
+# test_camera_v4l2 counts allocations on the acquisition path.
+TEST_LDFLAGS_test_camera_v4l2 := -Wl,--wrap=malloc -Wl,--wrap=calloc -Wl,--wrap=realloc
 $(BUILD)/tests/%: $(BUILD)/tests/%.c.o $(TEST_HELPERS) $(LIB)
 	@mkdir -p $(dir $@)
 	@echo "  LD    $@"
@@ -115,6 +117,32 @@ check: deps
 bench: deps-bench
 	@$(MAKE) --no-print-directory all BUILD=build-bench OPT="-O3 -march=native -g"
 	@for b in $(patsubst $(BUILD)/%,build-bench/%,$(BENCH_BIN)); do echo "== $$b"; CL_BUILD=build-bench $$b || exit 1; done
+
+# The matcher benchmarks' shared synthetic pallets (tools/mkscenes, docs/models.md), and the PCL baseline
+# (tools/bench/bench_match_pcl.cpp): PCL only here, its one heavy file compiled once at -O2 with PCL's flags.
+# Both run before the benchmarks above; the baseline leaves build-bench/scenes/pcl_result.json for bench_match.
+# (-Wno-array-bounds: GCC 12 misreads Eigen's SSE loads in umeyama, instantiated by PCL's registration headers.)
+PCL_PKGS := pcl_common pcl_features pcl_filters pcl_kdtree pcl_registration pcl_sample_consensus pcl_search \
+            pcl_segmentation
+BENCH_MAKE := $(MAKE) --no-print-directory BUILD=build-bench OPT="-O3 -march=native -g"
+.PHONY: bench-scenes bench-pcl
+bench: bench-pcl
+bench-scenes: deps-bench
+	@$(BENCH_MAKE) build-bench/mkscenes
+	@build-bench/mkscenes --out build-bench/scenes > build-bench/mkscenes.log || { cat build-bench/mkscenes.log; exit 1; }
+	@tail -n 1 build-bench/mkscenes.log
+build-bench/pcl/bench_match_pcl.o: tools/bench/bench_match_pcl.cpp include/clampless/mesh.h include/clampless/sample.h
+	@mkdir -p $(dir $@)
+	@echo "  CXX   $< (PCL, -O2, a minute or two)"
+	$(Q)$(CXX) -std=c++17 -O2 -g $(WARN) -Wno-array-bounds -pthread -fopenmp -Iinclude \
+	  $(patsubst -I%,-isystem %,$(shell pkg-config --cflags $(PCL_PKGS) eigen3 jansson 2>/dev/null)) -c $< -o $@
+build-bench/bench/bench_match_pcl: build-bench/pcl/bench_match_pcl.o build-bench/libclampless.a
+	@mkdir -p $(dir $@)
+	@echo "  LD    $@"
+	$(Q)$(CXX) -pthread -fopenmp $^ $(PKG_LIBS) $(shell pkg-config --libs $(PCL_PKGS) 2>/dev/null) -lstdc++ -lm -o $@
+bench-pcl: bench-scenes
+	@$(BENCH_MAKE) build-bench/bench/bench_match_pcl
+	@echo "== build-bench/bench/bench_match_pcl"; CL_BUILD=build-bench build-bench/bench/bench_match_pcl
 
 run: deps
 	@$(MAKE) --no-print-directory all
