@@ -16,10 +16,8 @@ void cl_camera_model_default_cell(cl_camera_model *m)
 	m->fx = m->fy = 25.0 / 0.0045; /* 25 mm lens, 4.5 um pixel pitch */
 	m->cx = 799.5;                  /* image centre in the pixel-centre convention */
 	m->cy = 599.5;
-	m->dist[0] = -0.06;
+	m->dist[0] = -0.06; /* radial only: a 25 mm machine-vision lens has no decentering worth a parameter */
 	m->dist[1] = 0.10;
-	m->dist[2] = 2e-4;
-	m->dist[3] = -1e-4;
 	/* x_C = x_P, y_C = -y_P, z_C = -z_P: looking down, image x along the pallet's x */
 	m->T_P_C = (cl_tf){ .r = { 1, 0, 0, 0, -1, 0, 0, 0, -1 }, .t = { 175.0, 130.0, 1250.0 } };
 }

@@ -33,7 +33,7 @@ typedef struct cl_camera_model {
 
 /* The simulated cell's camera, shared by cellsim and the tests (config/camera_sim.yml holds the same numbers):
  * 1600x1200, 25 mm lens on 4.5 um pixels (fx = fy = 25 / 0.0045 = 5555.6 px), principal point at the image
- * centre (799.5, 599.5), a mild barrel distortion (k1 = -0.06, k2 = 0.10, p1 = 2e-4, p2 = -1e-4), 1250 mm above
+ * centre (799.5, 599.5), a mild radial distortion (k1 = -0.06, k2 = 0.10, others 0), 1250 mm above
  * the centre of the 350 x 260 mm pallet (175, 130, 1250 in P) looking straight down, image x along the
  * pallet's x, image y along the pallet's -y. The field of view on the pallet top is 360 x 270 mm (0.225 mm per
  * pixel). The sweep's laser line runs along the pallet's y, that is along the image's columns: the extractor
