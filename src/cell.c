@@ -20,7 +20,7 @@ int cl_config_tf(const cl_config *cfg, const char *key, cl_tf *out)
 int cl_cell_geometry_from_config(const cl_config *cfg, const char *section, cl_cell_geometry *out)
 {
 	static const char *const known[] = { "T_W_P", "T_T_L", "T_T_G", "T_W_A", "pallet_size",
-					      "workspace_min", "workspace_max", NULL };
+					      "workspace_min", "workspace_max", "camera_calibration", NULL };
 	const char *sec = section ? section : "cell";
 	int rc = cl_config_check_keys(cfg, sec, known);
 	if (rc < 0)

@@ -20,7 +20,8 @@ typedef struct cl_cell_geometry {
 	double workspace_max[3];
 } cl_cell_geometry;
 
-/* Read section `section` ("cell"); every transform is checked to be rigid, errors name file, line and key. */
+/* Read section `section` ("cell"); every transform is checked to be rigid, errors name file, line and key.
+ * `cell.camera_calibration` (the camera model file, calib.h) is read by its users, not here. */
 int cl_cell_geometry_from_config(const cl_config *cfg, const char *section, cl_cell_geometry *out);
 
 /* Read a transform key (16 numbers, row-major) into out; absent keeps *out. */

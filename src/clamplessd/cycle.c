@@ -1,0 +1,781 @@
+/* The assembly cycle: a state machine advanced on every poll of the cell, on the event-loop thread.
+ *
+ * Wait for a pallet -> go to the sweep start -> laser on, sweep, acquire -> laser off -> match -> for each
+ * recipe step: plan, approach, pick, vacuum on, vacuum ok?, lift, place above, place, vacuum off, retreat ->
+ * home -> release the pallet. Every transition is logged; every step that changes the world is journaled
+ * (fsync'd) before the next begins, so a restart knows what was placed. Recovery is one rule: anything that
+ * made the pallet's picture stale (a fault, a lost link, a restart) rescans it, keeping the steps already
+ * placed. A part on the cup is finished first. */
+#include "daemon.h"
+
+#include "clampless/error.h"
+#include "clampless/log.h"
+#include "clampless/notify.h"
+
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+static const char *const state_names[ST_COUNT] = {
+	[ST_START] = "start", [ST_WAIT_PALLET] = "wait_pallet", [ST_SCAN_GOTO] = "scan_goto",
+	[ST_SCAN_SWEEP] = "scan_sweep", [ST_SCAN_SETTLE] = "scan_settle", [ST_MATCH] = "match",
+	[ST_NEXT_STEP] = "next_step", [ST_MOVE] = "move", [ST_VACUUM_ON] = "vacuum_on", [ST_VACUUM_OFF] = "vacuum_off",
+	[ST_HOME] = "home", [ST_RELEASE] = "release", [ST_FAULT_WAIT] = "fault_wait", [ST_ALARM] = "alarm",
+	[ST_STOPPED] = "stopped",
+};
+
+/* A move index past the plan's: "back up to the approach pose, then plan again" after a failed grip. */
+#define MOVE_BACK_UP CL_MOVE_COUNT
+
+const char *cycle_state_name(enum cycle_state s)
+{
+	return (unsigned)s < ST_COUNT ? state_names[s] : "?";
+}
+
+static int64_t now_ns(void)
+{
+	return cl_cell_io_now_ns();
+}
+
+static void set_state(struct daemon *d, enum cycle_state s)
+{
+	if (d->state == s)
+		return;
+	cl_info("cycle %llu: %s -> %s", (unsigned long long)d->cycle, state_names[d->state], state_names[s]);
+	d->state = s;
+	d->state_since_ns = now_ns();
+	cl_notify_status("cycle %llu: %s", (unsigned long long)d->cycle, state_names[s]);
+}
+
+static double since_ms(const struct daemon *d)
+{
+	return (double)(now_ns() - d->state_since_ns) / 1e6;
+}
+
+static void alarm_now(struct daemon *d, const char *fmt, ...) __attribute__((format(printf, 2, 3)));
+
+/* Append a journal record; a journal that cannot be written stops the cell (it could not prove later what it
+ * did). `fields` is stolen. */
+static void jrec(struct daemon *d, const char *type, json_t *fields)
+{
+	if (!fields)
+		fields = json_object();
+	json_object_set_new(fields, "cycle", json_integer((json_int_t)d->cycle));
+	int64_t rc = cl_journal_append(d->journal, type, fields);
+	json_decref(fields);
+	if (rc < 0 && d->state != ST_ALARM) {
+		cl_err("journal: %s", cl_err_msg());
+		alarm_now(d, "journal cannot be written");
+	}
+}
+
+static json_t *tf_json(const cl_tf *T)
+{
+	double m[16];
+	cl_tf_to_m16(T, m);
+	json_t *a = json_array();
+	for (int i = 0; i < 16; i++)
+		json_array_append_new(a, json_real(m[i]));
+	return a;
+}
+
+static void output(struct daemon *d, enum cl_cell_output o, bool on)
+{
+	if (cl_cell_io_set_output(d->io, o, on) < 0)
+		cl_warn("set output %d=%d: %s", (int)o, (int)on, cl_err_msg());
+}
+
+/* Laser and conveyor off; the vacuum stays as it is while a part is held (dropping it is worse). */
+static void safe_outputs(struct daemon *d)
+{
+	atomic_store(&d->acq.scanning, false);
+	output(d, CL_OUT_LASER, false);
+	output(d, CL_OUT_CONVEYOR, false);
+	if (!d->holding)
+		output(d, CL_OUT_VACUUM, false);
+}
+
+static void alarm_now(struct daemon *d, const char *fmt, ...)
+{
+	va_list ap;
+	va_start(ap, fmt);
+	vsnprintf(d->alarm_why, sizeof d->alarm_why, fmt, ap);
+	va_end(ap);
+	cl_err("ALARM: %s", d->alarm_why);
+	d->alarms++;
+	if (d->move_active && d->st_valid && d->st.state == CL_STATE_MOVING) {
+		struct cl_cell_cmd abort_cmd = { .code = CL_CMD_ABORT };
+		uint16_t seq;
+		cl_cell_io_send(d->io, &abort_cmd, &seq);
+	}
+	d->move_active = false;
+	safe_outputs(d);
+	set_state(d, ST_ALARM);
+	jrec(d, "alarm", json_pack("{s:s, s:i}", "why", d->alarm_why, "step", d->step));
+}
+
+/* ---- motions ---- */
+
+static void send_move(struct daemon *d, int code, const cl_tf *a, const cl_tf *b, double speed)
+{
+	d->move_cmd = (struct cl_cell_cmd){ .code = code, .speed_mm_s = speed, .a = *a, .b = b ? *b : *a };
+	d->move_active = true;
+	d->move_unsure = false;
+	d->move_sent_ns = now_ns();
+	int rc = cl_cell_io_send(d->io, &d->move_cmd, &d->move_seq);
+	if (rc == -CL_EREFUSED) {
+		d->move_active = false;
+		alarm_now(d, "robot refused %s: %s", cl_cellmap_cmd_name(code), cl_err_msg());
+		return;
+	}
+	if (rc < 0) {
+		/* The link failed mid-send: the robot may or may not have it. Polls will tell (ack_seq). */
+		cl_warn("send %s seq %u: %s; waiting for the link", cl_cellmap_cmd_name(code), d->move_seq, cl_err_msg());
+		d->move_unsure = true;
+	}
+	if (d->journal && d->cycle_open)
+		jrec(d, "target", json_pack("{s:i, s:i, s:s, s:o}", "step", d->step, "motion_seq", d->move_seq, "kind",
+					   cl_cellmap_cmd_name(code), "T_W_T", tf_json(a)));
+}
+
+/* 1 done, 0 pending, -1 failed. */
+static int move_progress(struct daemon *d)
+{
+	if (!d->move_active)
+		return 1;
+	if (d->move_unsure) {
+		if (d->st.ack_seq != d->move_seq) {
+			/* it never arrived: the same command again (same seq by the handshake, so never twice) */
+			int rc = cl_cell_io_send(d->io, &d->move_cmd, &d->move_seq);
+			if (rc == -CL_EREFUSED) {
+				d->move_active = false;
+				return -1;
+			}
+			if (rc < 0)
+				return 0;
+		}
+		d->move_unsure = false;
+	}
+	enum cl_cell_outcome o = cl_cell_io_cmd_outcome(&d->st, d->move_seq);
+	if (o == CL_OUTCOME_PENDING) {
+		if (d->motion_timeout_ms > 0 && (now_ns() - d->move_sent_ns) / 1000000 > d->motion_timeout_ms) {
+			alarm_now(d, "%s seq %u did not finish within %d ms (robot stalled?)", cl_cellmap_cmd_name(d->move_cmd.code),
+				  d->move_seq, d->motion_timeout_ms);
+			return -1;
+		}
+		return 0;
+	}
+	d->move_active = false;
+	d->times.robot_ns += now_ns() - d->move_sent_ns;
+	return o == CL_OUTCOME_DONE ? 1 : -1;
+}
+
+static cl_tf sweep_pose(const struct daemon *d, double x)
+{
+	/* flange axis pointing down: 180 degrees about x */
+	double t[3] = { x, d->sweep_y, d->sweep_height };
+	cl_tf T_P_T = cl_tf_from_rpy(M_PI, 0, 0, t);
+	return cl_tf_mul(&d->cell.T_W_P, &T_P_T);
+}
+
+/* ---- scanning ---- */
+
+static void drain_ring(struct daemon *d)
+{
+	const cl_profile3d *p;
+	while ((p = cl_ringbuf_peek(d->ring))) {
+		if (cl_cloud_reserve(&d->cloud, d->cloud.n + p->n) == 0)
+			for (uint32_t i = 0; i < p->n; i++) {
+				float xyz[3] = { p->pts[i].x, p->pts[i].y, p->pts[i].z };
+				cl_cloud_push(&d->cloud, xyz, NULL);
+			}
+		d->times.frames++;
+		cl_ringbuf_release(d->ring);
+	}
+}
+
+static void start_scan(struct daemon *d)
+{
+	drain_ring(d); /* whatever was left over from before */
+	d->cloud.n = 0;
+	d->times.frames = 0;
+	cl_tf a = sweep_pose(d, d->sweep_x0);
+	set_state(d, ST_SCAN_GOTO);
+	send_move(d, CL_CMD_MOVE_TO, &a, NULL, d->move_speed);
+}
+
+static void *match_worker(void *arg)
+{
+	struct daemon *d = arg;
+	d->match_rc = cl_match_run(d->matcher, &d->cloud, &d->match_result);
+	atomic_store(&d->match_done, true);
+	cl_evloop_wake(d->loop);
+	return NULL;
+}
+
+static void start_match(struct daemon *d)
+{
+	d->times.t_match_start = now_ns();
+	cl_match_result_finish(&d->match_result);
+	atomic_store(&d->match_done, false);
+	set_state(d, ST_MATCH);
+	int rc = pthread_create(&d->match_thread, NULL, match_worker, d);
+	if (rc != 0) {
+		alarm_now(d, "cannot start the matcher thread: %s", strerror(rc));
+		return;
+	}
+	d->match_running = true;
+}
+
+/* The detections as the planner needs them: footprints and heights from each model's mesh. */
+static void build_parts(struct daemon *d)
+{
+	d->n_parts = 0;
+	memset(d->taken, 0, sizeof d->taken);
+	for (size_t i = 0; i < d->match_result.n_detections && d->n_parts < MAX_PARTS; i++) {
+		const cl_detection *det = &d->match_result.detections[i];
+		const char *name = cl_match_model_name(d->matcher, det->model);
+		int model = cl_recipe_model_index(d->recipe, name);
+		if (model < 0)
+			continue;
+		cl_plan_part *p = &d->parts[d->n_parts++];
+		*p = (cl_plan_part){ .model = model, .T_P_M = det->T_P_M, .ambiguous = det->ambiguous,
+				     .confidence = det->confidence, .top_z = -1e9,
+				     .bbox_min = { 1e9, 1e9 }, .bbox_max = { -1e9, -1e9 } };
+		double lo[3], hi[3];
+		cl_mesh_bbox(&d->meshes[model], lo, hi);
+		for (int c = 0; c < 8; c++) {
+			double m[3] = { c & 1 ? hi[0] : lo[0], c & 2 ? hi[1] : lo[1], c & 4 ? hi[2] : lo[2] }, q[3];
+			cl_tf_apply(&det->T_P_M, m, q);
+			p->top_z = fmax(p->top_z, q[2]);
+			for (int k = 0; k < 2; k++) {
+				p->bbox_min[k] = fmin(p->bbox_min[k], q[k]);
+				p->bbox_max[k] = fmax(p->bbox_max[k], q[k]);
+			}
+		}
+	}
+}
+
+void cycle_match_done(struct daemon *d)
+{
+	if (!d->match_running || !atomic_load(&d->match_done))
+		return;
+	pthread_join(d->match_thread, NULL);
+	d->match_running = false;
+	d->times.t_match_end = now_ns();
+	d->times.match_ms = (double)(d->times.t_match_end - d->times.t_match_start) / 1e6;
+	if (d->match_rc < 0) {
+		alarm_now(d, "matcher failed: %s", cl_err_msg());
+		return;
+	}
+	build_parts(d);
+	json_t *list = json_array();
+	for (size_t i = 0; i < d->match_result.n_detections; i++) {
+		const cl_detection *det = &d->match_result.detections[i];
+		json_array_append_new(list, json_pack("{s:s, s:o, s:f, s:f, s:f, s:b}", "model",
+						      cl_match_model_name(d->matcher, det->model), "T_P_M", tf_json(&det->T_P_M),
+						      "rms_mm", det->rms_mm, "coverage", det->coverage, "confidence",
+						      det->confidence, "ambiguous", det->ambiguous));
+	}
+	cl_info("cycle %llu: %zu detections, %d unknown clusters, matched in %.1f ms", (unsigned long long)d->cycle,
+		d->match_result.n_detections, d->match_result.unknown_clusters, d->times.match_ms);
+	jrec(d, "detections", json_pack("{s:o, s:i, s:f}", "list", list, "unknown_clusters",
+					 d->match_result.unknown_clusters, "match_ms", d->times.match_ms));
+	set_state(d, ST_NEXT_STEP);
+}
+
+/* ---- pick and place ---- */
+
+static void begin_move(struct daemon *d, int index)
+{
+	d->move_index = index;
+	if (index == MOVE_BACK_UP) {
+		send_move(d, CL_CMD_MOVE_LINEAR, &d->plan.T_W_T[CL_MOVE_APPROACH], NULL, d->approach_speed);
+	} else {
+		bool linear = index == CL_MOVE_PICK || index == CL_MOVE_LIFT || index == CL_MOVE_PLACE || index == CL_MOVE_RETREAT;
+		if (!d->times.t_first_target)
+			d->times.t_first_target = now_ns();
+		send_move(d, linear ? CL_CMD_MOVE_LINEAR : CL_CMD_MOVE_TO, &d->plan.T_W_T[index], NULL,
+			  linear ? d->approach_speed : d->move_speed);
+	}
+	if (d->state != ST_ALARM)
+		set_state(d, ST_MOVE);
+}
+
+static json_t *plan_json(const cl_pick_plan *p)
+{
+	json_t *t = json_array();
+	for (int m = 0; m < CL_MOVE_COUNT; m++)
+		json_array_append_new(t, tf_json(&p->T_W_T[m]));
+	return t;
+}
+
+static void next_step(struct daemon *d)
+{
+	if (d->stop_requested) {
+		cl_notice("stopping between steps, as asked");
+		set_state(d, ST_STOPPED);
+		return;
+	}
+	int s = 0;
+	while (s < d->recipe->n_steps && d->step_done[s])
+		s++;
+	if (s == d->recipe->n_steps) {
+		cl_tf home = sweep_pose(d, d->sweep_x0);
+		set_state(d, ST_HOME);
+		send_move(d, CL_CMD_MOVE_TO, &home, NULL, d->move_speed);
+		return;
+	}
+	d->step = s;
+	int rc = cl_planner_plan_step(&d->limits, &d->cell, d->recipe, s, d->parts, d->n_parts, d->taken, &d->plan);
+	if (rc < 0) {
+		cl_warn("cycle %llu: step %d skipped: %s", (unsigned long long)d->cycle, s, cl_err_msg());
+		d->step_done[s] = 1;
+		d->parts_skipped++;
+		jrec(d, "skipped", json_pack("{s:i, s:s}", "step", s, "why", cl_err_msg()));
+		return;
+	}
+	d->taken[d->plan.part] = 1;
+	cl_info("cycle %llu: step %d: %s part %d (confidence %.2f), grasp %d", (unsigned long long)d->cycle, s,
+		d->recipe->models[d->recipe->steps[s].model].name, d->plan.part, d->parts[d->plan.part].confidence,
+		d->plan.grasp);
+	jrec(d, "plan", json_pack("{s:i, s:i, s:i, s:o}", "step", s, "part", d->plan.part, "grasp", d->plan.grasp,
+				  "targets", plan_json(&d->plan)));
+	begin_move(d, CL_MOVE_APPROACH);
+}
+
+static void move_done(struct daemon *d)
+{
+	switch (d->move_index) {
+	case CL_MOVE_APPROACH:
+		begin_move(d, CL_MOVE_PICK);
+		break;
+	case CL_MOVE_PICK:
+		output(d, CL_OUT_VACUUM, true);
+		set_state(d, ST_VACUUM_ON);
+		break;
+	case CL_MOVE_LIFT:
+		begin_move(d, CL_MOVE_PLACE_ABOVE);
+		break;
+	case CL_MOVE_PLACE_ABOVE:
+		begin_move(d, CL_MOVE_PLACE);
+		break;
+	case CL_MOVE_PLACE:
+		output(d, CL_OUT_VACUUM, false);
+		set_state(d, ST_VACUUM_OFF);
+		break;
+	case CL_MOVE_RETREAT:
+		d->step_done[d->step] = 1;
+		d->step_placed[d->step] = 1;
+		d->parts_placed++;
+		jrec(d, "placed", json_pack("{s:i, s:b, s:o}", "step", d->step, "ok", 1, "T_W_G", tf_json(&d->plan.T_W_G_place)));
+		set_state(d, ST_NEXT_STEP);
+		break;
+	case MOVE_BACK_UP:
+		set_state(d, ST_NEXT_STEP);
+		break;
+	}
+}
+
+/* ---- faults ---- */
+
+static bool in_transfer(const struct daemon *d)
+{
+	return d->holding && (d->state == ST_MOVE || d->state == ST_FAULT_WAIT) && d->move_index >= CL_MOVE_LIFT &&
+	       d->move_index <= CL_MOVE_PLACE;
+}
+
+static void enter_fault(struct daemon *d)
+{
+	d->faults++;
+	cl_warn("robot %s (fault %s): safe state, waiting for it to clear", d->st.estop ? "e-stop" : "fault",
+		cl_cellmap_fault_name(d->st.fault));
+	d->resume_state = d->state;
+	d->move_active = false;
+	safe_outputs(d);
+	jrec(d, "fault", json_pack("{s:s, s:b, s:i}", "fault", cl_cellmap_fault_name(d->st.fault), "estop", d->st.estop,
+				   "step", d->step));
+	set_state(d, ST_FAULT_WAIT);
+}
+
+/* After a fault or an alarm the world may have changed: finish a held part, else rescan (if mid-cycle). */
+static void resume(struct daemon *d)
+{
+	if (d->holding) {
+		begin_move(d, CL_MOVE_LIFT);
+	} else if (d->cycle_open) {
+		d->rescans = 0;
+		start_scan(d);
+	} else {
+		set_state(d, ST_WAIT_PALLET);
+	}
+}
+
+/* RESET clears a robot fault whose cause is gone; at most one every 200 ms (state_since is its clock). */
+static void send_reset(struct daemon *d)
+{
+	struct cl_cell_cmd reset = { .code = CL_CMD_RESET };
+	uint16_t seq;
+	if (cl_cell_io_send(d->io, &reset, &seq) < 0)
+		cl_warn("robot reset: %s", cl_err_msg());
+	d->state_since_ns = now_ns() - (int64_t)(d->state == ST_ALARM ? d->alarm_reset_s * 1e9 : 0);
+}
+
+/* ---- the tick ---- */
+
+static void feed_pose(struct daemon *d)
+{
+	/* The robot's clock, unwrapped to 64 bits and mapped onto ours by the lower envelope of (robot, arrival
+	 * - rtt/2) pairs: the pose was sampled within the request's round trip. */
+	if (d->st.robot_ms < d->robot_ms_last && d->robot_ms_last - d->st.robot_ms > 0x80000000u)
+		d->robot_ms_high += (int64_t)1 << 32; /* the u32 millisecond clock wrapped (every 49 days) */
+	d->robot_ms_last = d->st.robot_ms;
+	int64_t robot_ns = (d->robot_ms_high + d->st.robot_ms) * 1000000;
+	int64_t mid = d->st.host_ns - d->st.rtt_ns / 2;
+	if (cl_clocksync_add(d->robot_clock, robot_ns, mid) < 0)
+		cl_posesync_reset(d->poses); /* the robot clock jumped back: old samples must not bridge it */
+	int64_t host;
+	if (cl_clocksync_to_host(d->robot_clock, robot_ns, &host) < 0)
+		host = mid;
+	cl_posesync_push(d->poses, host, &d->st.T_W_T);
+}
+
+void cycle_tick(struct daemon *d)
+{
+	struct cl_cell_status st;
+	int rc = cl_cell_io_poll(d->io, &st);
+	int64_t now = now_ns();
+	if (d->watchdog && now - d->last_watchdog_ns > d->watchdog_period_ns / 2) {
+		cl_notify_watchdog();
+		d->last_watchdog_ns = now;
+	}
+	if (rc < 0) {
+		if (d->link_up) {
+			d->link_up = false;
+			d->link_losses++;
+			cl_warn("cell link lost: %s; pausing the cycle until it is back", cl_err_msg());
+			cl_posesync_reset(d->poses);
+			if (d->state == ST_SCAN_SWEEP || d->state == ST_SCAN_SETTLE)
+				atomic_store(&d->acq.scanning, false);
+		}
+		return;
+	}
+	if (!d->link_up) {
+		d->link_up = true;
+		cl_notice("cell link up");
+		if (d->state == ST_SCAN_SWEEP || d->state == ST_SCAN_SETTLE) {
+			/* the sweep's pose stream has a hole: scan again once the robot is done */
+			d->st = st;
+			d->st_valid = true;
+			d->move_active = d->move_active && cl_cell_io_cmd_outcome(&st, d->move_seq) == CL_OUTCOME_PENDING;
+			if (!d->move_active)
+				start_scan(d);
+			else
+				set_state(d, ST_SCAN_SETTLE);
+			return;
+		}
+	}
+	d->st = st;
+	d->st_valid = true;
+	feed_pose(d);
+
+	if (d->state != ST_SCAN_SWEEP && d->state != ST_SCAN_SETTLE && d->state != ST_MATCH)
+		drain_ring(d);
+	if (d->manual)
+		return; /* an operator has the cell (clamplessctl mode manual): the cycle waits where it is */
+
+	/* global conditions first */
+	bool robot_fault = st.estop || st.state == CL_STATE_FAULT;
+	if (robot_fault && st.fault == CL_FAULT_VACUUM_LOST && d->state != ST_ALARM) {
+		d->holding = false;
+		alarm_now(d, "vacuum lost in transfer (robot reports it), step %d", d->step);
+		return;
+	}
+	if (robot_fault && d->state != ST_FAULT_WAIT && d->state != ST_ALARM && d->state != ST_STOPPED &&
+	    d->state != ST_START) {
+		enter_fault(d);
+		return;
+	}
+	if (in_transfer(d) && !st.vacuum_ok && d->state == ST_MOVE) {
+		d->holding = false;
+		jrec(d, "placed", json_pack("{s:i, s:b, s:s}", "step", d->step, "ok", 0, "why", "vacuum lost in transfer"));
+		d->step_done[d->step] = 1;
+		alarm_now(d, "vacuum lost in transfer, step %d", d->step);
+		return;
+	}
+
+	int mp;
+	switch (d->state) {
+	case ST_START:
+		if (st.state == CL_STATE_MOVING || robot_fault || !st.robot_ready)
+			break; /* let a motion from before the restart finish, and the robot come up */
+		if (d->cycle_open) {
+			cl_notice("cycle %llu was open at start-up: %s", (unsigned long long)d->cycle,
+				  d->holding ? "finishing the held part" : "rescanning the pallet");
+			if (d->holding && !st.vacuum_ok) {
+				d->holding = false;
+				jrec(d, "placed", json_pack("{s:i, s:b, s:s}", "step", d->step, "ok", 0, "why",
+							    "part not on the cup after restart"));
+				d->step_done[d->step] = 1;
+			}
+			resume(d);
+		} else {
+			set_state(d, ST_WAIT_PALLET);
+		}
+		break;
+	case ST_WAIT_PALLET:
+		if (d->stop_requested) {
+			set_state(d, ST_STOPPED);
+			break;
+		}
+		if (d->reload_requested) {
+			d->reload_requested = false;
+			daemon_reload(d);
+		}
+		if (!st.pallet_in_pos) {
+			if (!(st.outputs & (1u << CL_COIL_CONVEYOR)))
+				output(d, CL_OUT_CONVEYOR, true);
+			break;
+		}
+		output(d, CL_OUT_CONVEYOR, false);
+		d->cycle++;
+		d->cycle_open = true;
+		snprintf(d->pallet, sizeof d->pallet, "pallet-%llu", (unsigned long long)d->cycle);
+		memset(d->step_done, 0, sizeof d->step_done);
+		memset(d->step_placed, 0, sizeof d->step_placed);
+		memset(&d->times, 0, sizeof d->times);
+		d->times.t_begin = now;
+		d->times.extract_ms = (double)atomic_load(&d->acq.c.extract_ns) / 1e6; /* the counter's value now */
+		d->rescans = 0;
+		jrec(d, "cycle_begin", json_pack("{s:s, s:s}", "recipe", d->recipe->name, "pallet", d->pallet));
+		start_scan(d);
+		break;
+	case ST_SCAN_GOTO:
+		if ((mp = move_progress(d)) == 0)
+			break;
+		if (mp < 0)
+			break; /* a fault: handled above on the next tick */
+		output(d, CL_OUT_LASER, true);
+		atomic_store(&d->acq.scanning, true);
+		d->times.t_sweep_start = now;
+		d->times.camera_errors_at_start = atomic_load(&d->acq.c.camera_errors);
+		{
+			cl_tf a = sweep_pose(d, d->sweep_x0), b = sweep_pose(d, d->sweep_x1);
+			set_state(d, ST_SCAN_SWEEP);
+			send_move(d, CL_CMD_SWEEP, &a, &b, d->sweep_speed);
+		}
+		break;
+	case ST_SCAN_SWEEP:
+		drain_ring(d);
+		if ((mp = move_progress(d)) == 0)
+			break;
+		if (mp < 0)
+			break;
+		d->times.t_sweep_end = now;
+		set_state(d, ST_SCAN_SETTLE);
+		break;
+	case ST_SCAN_SETTLE:
+		drain_ring(d);
+		if (d->move_active && move_progress(d) == 0)
+			break;
+		if (since_ms(d) < d->settle_ms)
+			break;
+		atomic_store(&d->acq.scanning, false);
+		output(d, CL_OUT_LASER, false);
+		drain_ring(d);
+		{
+			bool camera_trouble = atomic_load(&d->acq.c.camera_errors) != d->times.camera_errors_at_start || !atomic_load(&d->acq.camera_ok);
+			double sweep_s = (double)(d->times.t_sweep_end - d->times.t_sweep_start) / 1e9;
+			cl_info("cycle %llu: sweep %.2f s, %llu profiles, %zu points%s", (unsigned long long)d->cycle, sweep_s,
+				(unsigned long long)d->times.frames, d->cloud.n, camera_trouble ? ", camera lost during it" : "");
+			jrec(d, "scan", json_pack("{s:I, s:I, s:b, s:i}", "profiles", (json_int_t)d->times.frames, "points",
+						  (json_int_t)d->cloud.n, "camera_lost", camera_trouble, "rescan", d->rescans));
+			if (camera_trouble || d->times.frames == 0) {
+				if (d->rescans++ < 1) {
+					cl_warn("cycle %llu: scan incomplete (camera lost mid-sweep): rescanning once",
+						(unsigned long long)d->cycle);
+					start_scan(d);
+				} else {
+					alarm_now(d, "camera lost mid-sweep twice: no usable scan");
+				}
+				break;
+			}
+		}
+		d->times.points = d->cloud.n;
+		start_match(d);
+		break;
+	case ST_MATCH:
+		break; /* cycle_match_done() moves on */
+	case ST_NEXT_STEP:
+		next_step(d);
+		break;
+	case ST_MOVE:
+		if ((mp = move_progress(d)) == 1)
+			move_done(d);
+		else if (mp < 0 && d->state == ST_MOVE && !robot_fault)
+			alarm_now(d, "%s failed (result %s), step %d", cl_plan_move_name(d->move_index),
+				  cl_cellmap_result_name(st.result), d->step);
+		break;
+	case ST_VACUUM_ON:
+		if (st.vacuum_ok) {
+			d->holding = true;
+			jrec(d, "picked", json_pack("{s:i, s:b, s:i, s:o}", "step", d->step, "ok", 1, "grasp", d->plan.grasp,
+						   "targets", plan_json(&d->plan)));
+			begin_move(d, CL_MOVE_LIFT);
+		} else if (since_ms(d) > d->vacuum_timeout_ms) {
+			output(d, CL_OUT_VACUUM, false);
+			cl_warn("cycle %llu: step %d: no vacuum-ok within %d ms: backing off, trying another part",
+				(unsigned long long)d->cycle, d->step, d->vacuum_timeout_ms);
+			jrec(d, "picked", json_pack("{s:i, s:b, s:s}", "step", d->step, "ok", 0, "why", "no vacuum-ok"));
+			begin_move(d, MOVE_BACK_UP);
+		}
+		break;
+	case ST_VACUUM_OFF:
+		if (!st.vacuum_ok || since_ms(d) > d->vacuum_timeout_ms) {
+			d->holding = false;
+			begin_move(d, CL_MOVE_RETREAT);
+		}
+		break;
+	case ST_HOME:
+		if ((mp = move_progress(d)) == 0 || mp < 0)
+			break;
+		output(d, CL_OUT_PALLET_RELEASE, true);
+		output(d, CL_OUT_CONVEYOR, true);
+		set_state(d, ST_RELEASE);
+		break;
+	case ST_RELEASE:
+		if (st.pallet_in_pos && since_ms(d) < 10000)
+			break;
+		output(d, CL_OUT_PALLET_RELEASE, false);
+		d->times.t_end = now;
+		{
+			struct cycle_times *t = &d->times;
+			int placed = 0, skipped = 0;
+			for (int s = 0; s < d->recipe->n_steps; s++)
+				placed += d->step_placed[s], skipped += !d->step_placed[s];
+			double sweep_ms = (double)(t->t_sweep_end - t->t_sweep_start) / 1e6;
+			double latency_ms = t->t_first_target && t->t_sweep_end ? (double)(t->t_first_target - t->t_sweep_end) / 1e6 : -1;
+			cl_notice("cycle %llu done: %d placed, %d skipped; sweep %.0f ms, extraction %.1f ms, matching %.1f ms, "
+				  "robot %.0f ms, sweep end to first target %.1f ms, total %.0f ms",
+				  (unsigned long long)d->cycle, placed, skipped, sweep_ms,
+				  (double)atomic_load(&d->acq.c.extract_ns) / 1e6 - t->extract_ms, t->match_ms,
+				  (double)t->robot_ns / 1e6, latency_ms, (double)(t->t_end - t->t_begin) / 1e6);
+			jrec(d, "cycle_end", json_pack("{s:s, s:i, s:i, s:f, s:f, s:f, s:f, s:f, s:f}", "outcome", "done", "placed",
+						       placed, "skipped", skipped, "sweep_ms", sweep_ms, "extract_ms",
+						       (double)atomic_load(&d->acq.c.extract_ns) / 1e6 - t->extract_ms, "match_ms",
+						       t->match_ms, "robot_ms", (double)t->robot_ns / 1e6, "latency_ms", latency_ms,
+						       "total_ms", (double)(t->t_end - t->t_begin) / 1e6));
+		}
+		d->cycle_open = false;
+		d->cycles_done++;
+		if (d->max_cycles > 0 && d->cycles_done >= (uint64_t)d->max_cycles) {
+			cl_notice("%llu cycles done, as asked: stopping", (unsigned long long)d->cycles_done);
+			set_state(d, ST_STOPPED);
+		} else {
+			set_state(d, ST_WAIT_PALLET);
+		}
+		break;
+	case ST_FAULT_WAIT:
+		if (st.estop)
+			break;
+		if (st.state == CL_STATE_FAULT) {
+			if (since_ms(d) > 200)
+				send_reset(d);
+			break;
+		}
+		if (!st.robot_ready)
+			break;
+		cl_notice("robot fault cleared: resuming");
+		resume(d);
+		break;
+	case ST_ALARM:
+		if (d->alarm_reset_requested || (d->alarm_reset_s > 0 && since_ms(d) > d->alarm_reset_s * 1000)) {
+			if (st.state == CL_STATE_FAULT) {
+				if (since_ms(d) > d->alarm_reset_s * 1000 + 200)
+					send_reset(d);
+				break;
+			}
+			if (!st.robot_ready || st.state == CL_STATE_MOVING)
+				break;
+			cl_notice("alarm reset (%s): %s", d->alarm_reset_requested ? "by request" : "automatic", d->alarm_why);
+			d->alarm_reset_requested = false;
+			jrec(d, "alarm_reset", json_pack("{s:s}", "why", d->alarm_why));
+			d->holding = false;
+			output(d, CL_OUT_VACUUM, false);
+			resume(d);
+		}
+		break;
+	case ST_STOPPED:
+		cl_evloop_stop(d->loop);
+		break;
+	case ST_COUNT:
+		break;
+	}
+}
+
+/* The targets of the pick whose part is on the cup, from the journal's last "picked" record of that step. */
+struct recover_ctx {
+	struct daemon *d;
+	uint64_t cycle;
+	bool found;
+};
+
+static int recover_fn(json_t *rec, void *user)
+{
+	struct recover_ctx *c = user;
+	const char *type = json_string_value(json_object_get(rec, "type"));
+	if (!type || strcmp(type, "picked") || (uint64_t)json_integer_value(json_object_get(rec, "cycle")) != c->cycle ||
+	    json_integer_value(json_object_get(rec, "step")) != c->d->step || !json_is_true(json_object_get(rec, "ok")))
+		return 0;
+	json_t *targets = json_object_get(rec, "targets");
+	if (json_array_size(targets) != CL_MOVE_COUNT)
+		return 0;
+	for (int m = 0; m < CL_MOVE_COUNT; m++) {
+		json_t *a = json_array_get(targets, (size_t)m);
+		double v[16];
+		if (json_array_size(a) != 16)
+			return 0;
+		for (int i = 0; i < 16; i++)
+			v[i] = json_number_value(json_array_get(a, (size_t)i));
+		if (cl_tf_from_m16(v, "journal targets", &c->d->plan.T_W_T[m]) < 0)
+			return 0;
+	}
+	c->d->plan.step = c->d->step;
+	c->d->plan.grasp = (int)json_integer_value(json_object_get(rec, "grasp"));
+	c->found = true;
+	return 0;
+}
+
+int cycle_init(struct daemon *d, const cl_journal_state *js)
+{
+	d->state = ST_START;
+	d->state_since_ns = now_ns();
+	d->cycle = js->last_cycle;
+	d->cycle_open = js->cycle_open;
+	snprintf(d->pallet, sizeof d->pallet, "%s", js->pallet);
+	if (d->cycle_open) {
+		for (int s = 0; s < CL_JOURNAL_MAX_STEPS; s++) {
+			d->step_done[s] = js->done[s];
+			d->step_placed[s] = js->placed[s];
+			if (js->picked[s]) {
+				d->holding = true;
+				d->step = s;
+			}
+		}
+		int placed = 0;
+		for (int s = 0; s < CL_JOURNAL_MAX_STEPS; s++)
+			placed += js->placed[s];
+		if (d->holding) {
+			struct recover_ctx c = { .d = d, .cycle = d->cycle };
+			cl_journal_read(d->journal_path, recover_fn, &c, NULL);
+			if (!c.found) {
+				cl_warn("journal: step %d was picked but its targets are not in the journal: rescanning", d->step);
+				d->holding = false;
+			}
+		}
+		cl_notice("journal: cycle %llu open (pallet %s): %d step(s) placed before the restart%s",
+			  (unsigned long long)d->cycle, d->pallet, placed, d->holding ? ", a part on the cup" : "");
+	}
+	return 0;
+}
