@@ -100,7 +100,7 @@ typedef struct cl_laser_view {
 
 typedef struct cl_laser_fit {
 	cl_plane plane_T;    /* n . p + d = 0 in T, d <= 0 (T's origin on the negative side) */
-	cl_tf T_T_L;         /* L: z = the plane's normal, y = the line's direction (y . T's y >= 0), origin = the
+	cl_tf T_T_L;         /* L: z = the plane's normal, y = the lines' mean direction (y . T's y >= 0), origin = the
 	                      * foot of the perpendicular from T's origin (the emitter's position along the plane
 	                      * is not observable from lines) */
 	double rms_mm, max_mm;  /* point-to-plane residuals in T */
