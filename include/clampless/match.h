@@ -1,0 +1,142 @@
+/* The matcher: finds every known part in a point cloud of the pallet and reports its pose T_P_M.
+ *
+ * Frames and units as DESIGN.md: the cloud is in the pallet frame P (mm, z up, pallet top at z = 0), a model
+ * in its own frame M; a detection's T_P_M maps model points into P. Angles in radians unless named _deg.
+ *
+ * Pipeline (docs/matcher.md): pallet removal (z <= pallet_eps_mm, or within pallet_eps_mm of a fitted plane),
+ * voxel downsampling (voxel_mm), outlier removal (voxels whose 3x3x3 neighbourhood holds too few raw points),
+ * Euclidean clustering (cluster_radius_mm), then per cluster on a thread pool: hypotheses from the model's
+ * resting faces x yaw (the pallet constraint) and from PCA frames (the four proper sign choices), each scored
+ * on a subsample after a short ICP, the best refined by point-to-plane ICP (Tukey-weighted, trimmed) on the
+ * full-resolution points near the part, then checked against the scene's height map (coverage, see-through
+ * and continuation tests). A cluster may hold several parts (their inliers are removed in turn); a part split
+ * into two clusters gives one detection; a cluster that no model explains counts as unknown.
+ *
+ * Models are meshes (sampled once, at load, to points with normals) or scanned clouds, with a precomputed
+ * closest-point grid for O(1) correspondence lookups. A model may declare symmetries; a symmetric part's
+ * equivalent poses are reported as one canonical pose (cl_match_canonical).
+ *
+ * Threads: a cl_match is used by one thread at a time; cl_match_run starts its own workers (params.threads)
+ * and joins them before returning. No global state: two matchers are independent. Results are deterministic
+ * for a given seed, whatever the number of threads. */
+#ifndef CLAMPLESS_MATCH_H
+#define CLAMPLESS_MATCH_H
+
+#include "clampless/mesh.h"
+#include "clampless/pose.h"
+
+#include <stdbool.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+typedef struct cl_match cl_match;
+
+typedef struct cl_match_params {
+	double voxel_mm;            /* downsampling voxel for search and clustering; default 2 */
+	double pallet_eps_mm;       /* points with z <= eps (or within eps of the fitted plane) are pallet; 0.5 */
+	bool pallet_fit_plane;      /* fit the pallet plane (tilted pallet) instead of z = 0; false */
+	double outlier_ratio;       /* a voxel is an outlier when its 3x3x3 neighbourhood holds fewer raw points
+	                               than this times the median neighbourhood; 0.1 */
+	double cluster_radius_mm;   /* voxel centroids closer than this join one cluster; 0 = 1.5 voxel */
+	int min_cluster_voxels;     /* smaller clusters are noise, neither matched nor counted; 15 */
+	int yaw_steps;              /* yaw hypotheses per resting face besides the PCA ones (RANSAC-style
+	                               sweep); 12 */
+	int seeds;                  /* random local seeds per cluster when a cluster is larger than one part; 6 */
+	int keep_hypotheses;        /* hypotheses refined by full ICP per model and seed; 3 */
+	int icp_iterations;         /* coarse ICP iterations per kept hypothesis; 10 (the fine stage adds 9) */
+	int refine_max_points;      /* full-resolution points used by the final ICP, at most; 6000 */
+	double inlier_mm;           /* a point within this of the model surface is an inlier; 0.5 */
+	double max_rms_mm;          /* reject a fit whose inlier RMS is larger; 0.2 */
+	double min_coverage;        /* reject a fit covering less of the model's visible footprint; 0.3 */
+	double max_see_through;     /* reject when more of the footprint shows the scene below the model; 0.08 */
+	double max_continuation;    /* reject when the scene surface continues past more of the outline; 0.6 */
+	double max_lift_mm;         /* reject a pose whose lowest point is farther than this from the pallet (parts
+	                               rest on it; one lying on another part is not reported); 3 */
+	double ambiguity_margin;    /* ambiguous when the second-best distinct pose scores >= (1 - margin) *
+	                               best; 0.03 */
+	int threads;                /* worker threads; default 2 */
+	uint64_t seed;              /* for the random seeds and subsamples; default 1 */
+} cl_match_params;
+
+void cl_match_params_default(cl_match_params *p);
+
+/* A model's symmetries: rotations R (row-major, in M, about the point `center` of M) such that the model
+ * rotated by R is the same solid; identity is implied. `continuous` adds every rotation about `axis` (through
+ * `center`, unit or not). Of all equivalent poses T_P_M * S the matcher reports the one whose rotation is
+ * nearest to the identity in P (model axes as close as possible to the pallet's). */
+typedef struct cl_match_symmetry {
+	int n_rotations;
+	const double (*rotations)[9];
+	bool continuous;
+	double axis[3];
+	double center[3]; /* mm, in M; zero: M's origin */
+} cl_match_symmetry;
+
+/* Parse a symmetry spec: "none", "A:N" (N-fold about M's axis A, one of x y z), "A:inf" (continuous about A),
+ * optionally followed by ",flip" (adds 180 degrees about x, or z for A = x: a part whose two ends are alike),
+ * and "@X,Y,Z" for the centre (default M's origin): "z:2,flip@0,0,7.5". The rotations live in `store` (room
+ * for 64). Error (message names spec) when malformed. */
+int cl_match_symmetry_parse(const char *spec, cl_match_symmetry *out, double (*store)[9]);
+
+int cl_match_create(const cl_match_params *params, cl_match **out);
+void cl_match_destroy(cl_match *m);
+
+/* Add a model from a mesh (mm, in M; closed, counter-clockwise from outside): sampled to points with normals,
+ * its resting faces and closest-point grid precomputed. Returns the model's index (0, 1, ...). Errors: name
+ * empty, too long (63) or taken, empty or degenerate mesh, NaN vertices, a part larger than 2 m. */
+int cl_match_add_mesh(cl_match *m, const char *name, const cl_mesh *mesh, const cl_match_symmetry *sym);
+/* Add a model from a scanned cloud (mm, in M); normals are estimated (FLANN kNN) when it has none and
+ * oriented away from the cloud's centroid. Resting faces come from its large planar patches. */
+int cl_match_add_cloud(cl_match *m, const char *name, const cl_cloud *cloud, const cl_match_symmetry *sym);
+/* Read FILE (STL/PLY mesh, or a PLY point cloud when it has no faces) and add it. */
+int cl_match_add_file(cl_match *m, const char *name, const char *path, const cl_match_symmetry *sym);
+
+int cl_match_model_count(const cl_match *m);
+/* The model's name (owned by m), or NULL when out of range. */
+const char *cl_match_model_name(const cl_match *m, int model);
+/* The canonical representative of T_P_M among the model's symmetric equivalents (T_P_M itself when the
+ * model has no symmetry or the index is out of range). */
+cl_tf cl_match_canonical(const cl_match *m, int model, const cl_tf *T_P_M);
+/* Error of an estimated pose against the truth, modulo the model's symmetry: the smallest rotation angle (rad)
+ * over the equivalent poses, and the translation distance (mm). -CL_EINVAL for a bad model index. */
+int cl_match_pose_error(const cl_match *m, int model, const cl_tf *est, const cl_tf *truth, double *angle,
+			double *trans_mm);
+
+typedef struct cl_detection {
+	int model;           /* index into the matcher's models */
+	cl_tf T_P_M;         /* canonical pose */
+	double rms_mm;       /* RMS point-to-surface distance of the inliers */
+	double inlier_frac;  /* inliers / scene points in the model's neighbourhood */
+	int n_inliers;       /* full-resolution inlier points */
+	double coverage;     /* fraction of the model's top-view footprint that the scan measured */
+	double confidence;   /* 0..1: coverage, inlier fraction, rms and the margin over the next pose */
+	double margin;       /* 1 - second-best / best score, over distinct poses and models (1 when none) */
+	bool ambiguous;      /* margin < ambiguity_margin: do not pick */
+	int cluster;         /* the cluster it was found in */
+} cl_detection;
+
+typedef struct cl_match_result {
+	size_t n_detections;
+	cl_detection *detections; /* owned; free with cl_match_result_finish */
+	int n_clusters;           /* clusters searched */
+	int unknown_clusters;     /* clusters (or leftovers of clusters) that no model explains */
+	size_t n_points_used;     /* points above the pallet and not outliers */
+	double time_ms;           /* wall time of cl_match_run */
+} cl_match_result;
+
+/* Match a cloud (in P). *out is filled (zeroed first); on error it stays empty. Errors: NULL arguments, no
+ * models, NaN-only or empty cloud is not an error (no detections), out of memory. */
+int cl_match_run(cl_match *m, const cl_cloud *cloud, cl_match_result *out);
+void cl_match_result_finish(cl_match_result *r);
+
+/* The result as JSON text (the `clamplessctl match` format), malloc'd for the caller; NULL when out of memory. */
+char *cl_match_result_json(const cl_match *m, const cl_match_result *r);
+
+#ifdef __cplusplus
+}
+#endif
+#endif

@@ -1,0 +1,633 @@
+/* The per-cluster search: hypotheses (resting faces x yaw, PCA frames), scoring, ICP, the view checks. */
+#include "match_private.hpp"
+
+#include "clampless/log.h"
+
+#include <algorithm>
+#include <cstdlib>
+#include <random>
+#include <unordered_map>
+
+namespace clm {
+
+typedef Eigen::Matrix<double, 6, 6> Mat6;
+typedef Eigen::Matrix<double, 6, 1> Vec6;
+
+int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
+	bool planar)
+{
+	int used = 0;
+	if (step < 1)
+		step = 1;
+	/* rotations about the points' centroid keep the normal equations well conditioned */
+	Vec3 c = Vec3::Zero();
+	size_t nc = 0;
+	for (size_t i = 0; i < n; i += step, nc++)
+		c += Vec3(pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]);
+	if (nc == 0)
+		return 0;
+	c /= (double)nc;
+	const float cx = (float)c[0], cy = (float)c[1], cz = (float)c[2];
+	for (int it = 0; it < iters; it++) {
+		double dmax = iters > 1 ? dmax0 * std::pow(dmax1 / dmax0, (double)it / (iters - 1)) : dmax1;
+		Pose Ti = T.inverse(); /* T_M_Q */
+		float R[9], t[3], Rq[9];
+		for (int r = 0; r < 3; r++) {
+			for (int k = 0; k < 3; k++) {
+				R[3 * r + k] = (float)Ti.R(r, k);
+				Rq[3 * r + k] = (float)T.R(r, k);
+			}
+			t[r] = (float)Ti.t[r];
+		}
+		const float inv2 = (float)(1.0 / (dmax * dmax)), dm = (float)dmax;
+		double H[21] = { 0 }, g[6] = { 0 };
+		used = 0;
+		for (size_t i = 0; i < n; i += step) {
+			const float *p = &pts[3 * i];
+			float qx = R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + t[0];
+			float qy = R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1];
+			float qz = R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + t[2];
+			Corr cr;
+			if (!corr(m, qx, qy, qz, &cr) || cr.dist > dm)
+				continue;
+			float u = 1 - cr.dist * cr.dist * inv2, w = u * u;
+			const float *nm = cr.n;
+			/* the normal in Q; the model moves by (omega about c, v): r' = r - ((p - c) x n) . omega - n . v */
+			float nx = Rq[0] * nm[0] + Rq[1] * nm[1] + Rq[2] * nm[2];
+			float ny = Rq[3] * nm[0] + Rq[4] * nm[1] + Rq[5] * nm[2];
+			float nz = Rq[6] * nm[0] + Rq[7] * nm[1] + Rq[8] * nm[2];
+			float px = p[0] - cx, py = p[1] - cy, pz = p[2] - cz;
+			float J[6] = { py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx, nx, ny, nz };
+			int k = 0;
+			for (int a = 0; a < 6; a++) {
+				float wa = w * J[a];
+				for (int b = a; b < 6; b++)
+					H[k++] += wa * J[b];
+				g[a] += wa * cr.dpl;
+			}
+			used++;
+		}
+		if (used < 6)
+			break;
+		Mat6 A;
+		int k = 0;
+		for (int a = 0; a < 6; a++)
+			for (int b = a; b < 6; b++) {
+				A(a, b) = H[k];
+				A(b, a) = H[k];
+				k++;
+			}
+		Vec6 gv;
+		for (int a = 0; a < 6; a++)
+			gv[a] = g[a];
+		Vec6 x = Vec6::Zero();
+		if (planar) {
+			/* yaw about z and x, y only: the part keeps resting on its face */
+			const int id[3] = { 2, 3, 4 };
+			Mat3 A3;
+			Vec3 g3;
+			for (int a = 0; a < 3; a++) {
+				g3[a] = gv[id[a]];
+				for (int b = 0; b < 3; b++)
+					A3(a, b) = A(id[a], id[b]);
+			}
+			A3.diagonal().array() += 1e-6 * A3.trace() / 3 + 1e-12;
+			Vec3 x3 = A3.ldlt().solve(g3);
+			for (int a = 0; a < 3; a++)
+				x[id[a]] = x3[a];
+		} else {
+			A.diagonal().array() += 1e-6 * A.trace() / 6 + 1e-12;
+			x = A.ldlt().solve(gv);
+		}
+		if (!x.allFinite())
+			break;
+		/* minimising sum w (r - J x)^2 gives J^T J x = J^T r */
+		Vec3 w = x.head<3>(), v = x.tail<3>();
+		double ang = w.norm();
+		Mat3 Rd = ang > 1e-12 ? Mat3(Eigen::AngleAxisd(ang, w / ang)) : Mat3::Identity();
+		T.R = Rd * T.R;
+		T.t = Rd * (T.t - c) + c + v;
+		if (ang < 1e-7 && v.norm() < 1e-6)
+			break;
+	}
+	T.R = orthonormalize(T.R);
+	return used;
+}
+
+double soft_score(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau)
+{
+	Pose Ti = T.inverse();
+	float R[9], t[3];
+	for (int r = 0; r < 3; r++) {
+		for (int c = 0; c < 3; c++)
+			R[3 * r + c] = (float)Ti.R(r, c);
+		t[r] = (float)Ti.t[r];
+	}
+	const float inv2 = (float)(1.0 / (tau * tau));
+	double s = 0;
+	if (step < 1)
+		step = 1;
+	for (size_t i = 0; i < n; i += step) {
+		const float *p = &pts[3 * i];
+		Corr c;
+		if (!corr(m, R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + t[0], R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1],
+			  R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + t[2], &c))
+			continue;
+		float u = 1 - c.dist * c.dist * inv2;
+		if (u > 0)
+			s += u;
+	}
+	return s;
+}
+
+void view_check(const Model &m, const Scene &s, const Pose &T, ViewCheck *out)
+{
+	*out = ViewCheck();
+	if (s.hnx == 0)
+		return;
+	const double inv = 1.0 / s.voxel;
+	size_t n = m.hm.size() / 3;
+	std::vector<float> q(3 * n);
+	int x0 = 1 << 30, y0 = 1 << 30, x1 = -(1 << 30), y1 = -(1 << 30);
+	out->min_z = 1e300;
+	for (size_t i = 0; i < n; i++) {
+		Vec3 p = T * Vec3(m.hm[3 * i], m.hm[3 * i + 1], m.hm[3 * i + 2]);
+		out->min_z = std::min(out->min_z, p[2]);
+		q[3 * i] = (float)p[0];
+		q[3 * i + 1] = (float)p[1];
+		q[3 * i + 2] = (float)p[2];
+		int ix = (int)std::floor((p[0] - s.hx0) * inv), iy = (int)std::floor((p[1] - s.hy0) * inv);
+		x0 = std::min(x0, ix);
+		y0 = std::min(y0, iy);
+		x1 = std::max(x1, ix);
+		y1 = std::max(y1, iy);
+	}
+	x0--;
+	y0--;
+	x1++;
+	y1++;
+	int w = x1 - x0 + 1, h = y1 - y0 + 1;
+	if (w <= 0 || h <= 0 || (double)w * h > 4e6)
+		return;
+	std::vector<float> hm((size_t)w * h, NAN);
+	for (size_t i = 0; i < n; i++) {
+		int ix = (int)std::floor((q[3 * i] - s.hx0) * inv) - x0, iy = (int)std::floor((q[3 * i + 1] - s.hy0) * inv) - y0;
+		float &c = hm[(size_t)iy * w + ix];
+		if (!(c >= q[3 * i + 2]))
+			c = q[3 * i + 2];
+	}
+	auto M = [&](int x, int y) -> float {
+		if (x < 0 || y < 0 || x >= w || y >= h)
+			return NAN;
+		return hm[(size_t)y * w + x];
+	};
+	const int dx4[4] = { 1, -1, 0, 0 }, dy4[4] = { 0, 0, 1, -1 };
+	int interior = 0, int_cov = 0, all_cov = 0;
+	for (int y = 0; y < h; y++)
+		for (int x = 0; x < w; x++) {
+			float hmv = M(x, y);
+			if (std::isnan(hmv))
+				continue;
+			out->footprint++;
+			float hs = s.height(x + x0, y + y0);
+			bool inner = true;
+			for (int k = 0; k < 4; k++) {
+				if (!std::isnan(M(x + dx4[k], y + dy4[k])))
+					continue;
+				inner = false;
+				out->boundary++;
+				float hn = s.height(x + dx4[k] + x0, y + dy4[k] + y0);
+				if (hn >= hmv - 1.5f)
+					out->continued++;
+			}
+			bool cov = !std::isnan(hs) && std::fabs(hs - hmv) <= 1.5f;
+			all_cov += cov;
+			if (inner) {
+				interior++;
+				int_cov += cov;
+				if (!std::isnan(hs) && hs < hmv - 3.0f)
+					out->see_through++;
+			}
+		}
+	/* coverage and see-through on the interior (edge cells straddle the outline); all cells for tiny parts */
+	if (interior >= 10) {
+		out->covered = int_cov;
+		out->footprint = interior;
+	} else {
+		out->covered = all_cov;
+	}
+}
+
+namespace {
+
+struct Cand {
+	int model;
+	Pose T; /* T_Q_M */
+	double score;
+};
+
+struct RegionStats {
+	Vec3 c;
+	Mat3 U; /* principal axes, largest first, det +1 */
+	double cx, cy, angle, aniso, top;
+};
+
+RegionStats region_stats(const Scene &s, const std::vector<int32_t> &vox)
+{
+	RegionStats r;
+	Vec3 c = Vec3::Zero();
+	double top = -1e300;
+	for (int32_t v : vox) {
+		Vec3 p(s.vc[3 * v], s.vc[3 * v + 1], s.vc[3 * v + 2]);
+		c += p;
+		top = std::max(top, p[2]);
+	}
+	c /= (double)std::max<size_t>(1, vox.size());
+	Mat3 C = Mat3::Zero();
+	double sxx = 0, syy = 0, sxy = 0;
+	for (int32_t v : vox) {
+		Vec3 d = Vec3(s.vc[3 * v], s.vc[3 * v + 1], s.vc[3 * v + 2]) - c;
+		C += d * d.transpose();
+		sxx += d[0] * d[0];
+		syy += d[1] * d[1];
+		sxy += d[0] * d[1];
+	}
+	Eigen::SelfAdjointEigenSolver<Mat3> es(C);
+	r.U.col(0) = es.eigenvectors().col(2);
+	r.U.col(1) = es.eigenvectors().col(1);
+	r.U.col(2) = r.U.col(0).cross(r.U.col(1));
+	r.c = c;
+	r.cx = c[0];
+	r.cy = c[1];
+	r.angle = 0.5 * std::atan2(2 * sxy, sxx - syy);
+	double tr = sxx + syy, det = sxx * syy - sxy * sxy, disc = std::sqrt(std::max(0.0, tr * tr / 4 - det));
+	r.aniso = std::sqrt((tr / 2 + disc) / std::max(1e-9, tr / 2 - disc));
+	r.top = top;
+	return r;
+}
+
+bool distinct(const Model &m, const Pose &a, const Pose &b, double ang_rad, double trans_mm)
+{
+	double ang, tr;
+	sym_distance(m, a, b, &ang, &tr);
+	return ang > ang_rad || tr > trans_mm;
+}
+
+/* Voxel centroids of a set, as a packed array. */
+std::vector<float> centroids(const Scene &s, const std::vector<int32_t> &vox, size_t max_n)
+{
+	size_t step = std::max<size_t>(1, (vox.size() + max_n - 1) / max_n);
+	std::vector<float> out;
+	out.reserve(3 * (vox.size() / step + 1));
+	for (size_t i = 0; i < vox.size(); i += step)
+		out.insert(out.end(), &s.vc[3 * (size_t)vox[i]], &s.vc[3 * (size_t)vox[i]] + 3);
+	return out;
+}
+
+/* Hypotheses for one model on one region, each after a short ICP on a subsample, best first, distinct. */
+void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int32_t> &region, std::vector<Cand> &out)
+{
+	const Model &m = mt.models[mi];
+	const cl_match_params &p = mt.p;
+	RegionStats rs = region_stats(s, region);
+	std::vector<float> sub = centroids(s, region, 150);
+	size_t ns = sub.size() / 3;
+	const double vox = s.voxel, tau = std::max(1.0, 0.5 * vox);
+	std::vector<Cand> c;
+	auto add = [&](const Pose &T, bool planar) {
+		Pose X = T;
+		icp(m, sub.data(), ns, 1, X, 4, 3 * vox, 1.5 * vox, planar);
+		c.push_back({ mi, X, soft_score(m, sub.data(), ns, 1, X, tau) });
+		if (getenv("CL_MATCH_TRACE"))
+			cl_debug("hyp model %d: t0 %.1f %.1f %.1f -> %.1f %.1f %.1f score %.1f/%zu", mi, T.t[0], T.t[1], T.t[2], X.t[0],
+				 X.t[1], X.t[2], c.back().score, ns);
+	};
+	for (const RestFace &f : m.faces) {
+		if (std::fabs(f.height - rs.top) > std::max(2.5, 0.08 * f.height))
+			continue;
+		std::vector<double> yaws;
+		double y0 = rs.angle - f.top_angle;
+		if (f.aniso > 1.15 && rs.aniso > 1.1) {
+			yaws.push_back(y0);
+			yaws.push_back(y0 + M_PI);
+		}
+		int steps = std::max(p.yaw_steps, f.aniso > 1.15 ? 0 : 8);
+		for (int k = 0; k < steps; k++)
+			yaws.push_back(y0 + (k + 0.5) * 2 * M_PI / steps);
+		for (double yaw : yaws) {
+			Pose T;
+			T.R = rot_z(yaw);
+			Vec3 tc = T.R * Vec3(f.top_cx, f.top_cy, 0);
+			T.t = Vec3(rs.cx - tc[0], rs.cy - tc[1], 0);
+			add(T * f.T_S_M, true);
+		}
+	}
+	/* PCA frames: the four proper sign choices */
+	const double sg[4][3] = { { 1, 1, 1 }, { 1, -1, -1 }, { -1, 1, -1 }, { -1, -1, 1 } };
+	for (int k = 0; k < 4; k++) {
+		Mat3 D = Vec3(sg[k][0], sg[k][1], sg[k][2]).asDiagonal();
+		Pose T;
+		T.R = rs.U * D * m.pca.transpose();
+		T.t = rs.c - T.R * m.centroid;
+		add(T, false);
+	}
+	std::stable_sort(c.begin(), c.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
+	int kept = 0;
+	for (const Cand &x : c) {
+		bool dup = false;
+		for (const Cand &y : out)
+			if (y.model == mi && !distinct(m, x.T, y.T, 5 * M_PI / 180, 3.0)) {
+				dup = true;
+				break;
+			}
+		if (dup)
+			continue;
+		out.push_back(x);
+		if (++kept >= p.keep_hypotheses)
+			break;
+	}
+}
+
+/* Full-resolution points near a pose: raw points of kept voxels whose centroid lies within 3 mm of the model. */
+std::vector<float> near_points(const Model &m, const Scene &s, const Pose &T, size_t max_n)
+{
+	Pose Ti = T.inverse();
+	Vec3 cq = T * m.centroid;
+	double r2 = (m.radius + 3) * (m.radius + 3);
+	std::vector<int32_t> vs;
+	size_t total = 0;
+	size_t nv = s.vcluster.size();
+	for (size_t v = 0; v < nv; v++) {
+		if (s.vcluster[v] < 0)
+			continue;
+		const float *p = &s.vc[3 * v];
+		double dx = p[0] - cq[0], dy = p[1] - cq[1], dz = p[2] - cq[2];
+		if (dx * dx + dy * dy + dz * dz > r2)
+			continue;
+		Vec3 q = Ti * Vec3(p[0], p[1], p[2]);
+		Corr c;
+		if (!corr(m, (float)q[0], (float)q[1], (float)q[2], &c) || c.dist > 3.0f)
+			continue;
+		vs.push_back((int32_t)v);
+		total += s.vstart[v + 1] - s.vstart[v];
+	}
+	size_t step = std::max<size_t>(1, (total + max_n - 1) / std::max<size_t>(1, max_n));
+	std::vector<float> out;
+	out.reserve(3 * (total / step + 1));
+	size_t k = 0;
+	for (int32_t v : vs)
+		for (uint32_t i = s.vstart[v]; i < s.vstart[v + 1]; i++, k++)
+			if (k % step == 0)
+				out.insert(out.end(), &s.raw[3 * (size_t)i], &s.raw[3 * (size_t)i] + 3);
+	return out;
+}
+
+struct Fine {
+	Pose T;
+	std::vector<float> pts;
+	double rms = 0, frac = 0, soft = 0;
+	int inliers = 0;
+	ViewCheck vc;
+};
+
+void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, Fine &f)
+{
+	const Model &m = mt.models[mi];
+	const cl_match_params &p = mt.p;
+	f.T = T0;
+	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
+	size_t n = f.pts.size() / 3;
+	icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), false);
+	/* the points near the refined pose, once more */
+	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
+	n = f.pts.size() / 3;
+	icp(m, f.pts.data(), n, 1, f.T, 3, std::max(0.3, p.inlier_mm), std::max(0.3, p.inlier_mm), false);
+	Pose Ti = f.T.inverse();
+	double ss = 0;
+	int in = 0;
+	for (size_t i = 0; i < n; i++) {
+		Vec3 q = Ti * Vec3(f.pts[3 * i], f.pts[3 * i + 1], f.pts[3 * i + 2]);
+		Corr c;
+		if (!corr(m, (float)q[0], (float)q[1], (float)q[2], &c) || c.dist > p.inlier_mm)
+			continue;
+		ss += (double)c.dpl * c.dpl;
+		in++;
+	}
+	f.inliers = in;
+	f.rms = in ? std::sqrt(ss / in) : 1e9;
+	f.frac = n ? (double)in / n : 0;
+	view_check(m, s, f.T, &f.vc);
+}
+
+/* The comparable score of a pose on a fixed point set: soft inliers less the see-through cells (in points). */
+double final_score(const Model &m, const Scene &s, const std::vector<float> &pts, const Pose &T, double tau,
+		   const ViewCheck &ref)
+{
+	ViewCheck vc;
+	view_check(m, s, T, &vc);
+	double per_cell = ref.covered ? (double)(pts.size() / 3) / ref.covered : 1;
+	return soft_score(m, pts.data(), pts.size() / 3, 1, T, tau) - per_cell * vc.see_through;
+}
+
+std::vector<std::vector<int32_t>> components(const Scene &s, const std::vector<int32_t> &vox, int min_size)
+{
+	std::unordered_map<int32_t, int> local;
+	for (size_t i = 0; i < vox.size(); i++)
+		local[vox[i]] = (int)i;
+	std::vector<int> comp(vox.size(), -1);
+	std::vector<std::vector<int32_t>> out;
+	std::vector<int> stack;
+	for (size_t i = 0; i < vox.size(); i++) {
+		if (comp[i] >= 0)
+			continue;
+		std::vector<int32_t> cur;
+		comp[i] = 1;
+		stack.push_back((int)i);
+		while (!stack.empty()) {
+			int k = stack.back();
+			stack.pop_back();
+			cur.push_back(vox[k]);
+			const int32_t *c = &s.vix[3 * (size_t)vox[k]];
+			for (int dz = -1; dz <= 1; dz++)
+				for (int dy = -1; dy <= 1; dy++)
+					for (int dx = -1; dx <= 1; dx++) {
+						int32_t u = s.hash.find(vox_key(c[0] + dx, c[1] + dy, c[2] + dz));
+						if (u < 0)
+							continue;
+						auto it = local.find(u);
+						if (it == local.end() || comp[it->second] >= 0)
+							continue;
+						comp[it->second] = 1;
+						stack.push_back(it->second);
+					}
+		}
+		if ((int)cur.size() >= min_size)
+			out.push_back(std::move(cur));
+	}
+	return out;
+}
+
+} // namespace
+
+void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out)
+{
+	const cl_match_params &p = mt.p;
+	const std::vector<int32_t> &all = s.clusters[ci];
+	std::vector<char> active(all.size(), 1);
+	std::mt19937_64 rng(p.seed * 0x9e3779b97f4a7c15ULL + (uint64_t)ci * 0x632be59bd9b4e019ULL + 1);
+	const double vox = s.voxel;
+	for (int round = 0; round < 16; round++) {
+		std::vector<int32_t> A;
+		for (size_t i = 0; i < all.size(); i++)
+			if (active[i])
+				A.push_back(all[i]);
+		if ((int)A.size() < p.min_cluster_voxels)
+			break;
+		/* hypotheses from the whole set, and from local regions around random seeds when the set is larger
+		 * than one part (touching parts) */
+		std::vector<Cand> cands;
+		for (int mi = 0; mi < (int)mt.models.size(); mi++) {
+			const Model &m = mt.models[mi];
+			hypotheses(mt, mi, s, A, cands);
+			double expect = 0.5 * m.area / (vox * vox);
+			if ((double)A.size() > 1.5 * expect) {
+				std::uniform_int_distribution<size_t> pick(0, A.size() - 1);
+				double r = m.radius_xy + vox, r2 = r * r;
+				for (int k = 0; k < p.seeds; k++) {
+					const float *sp = &s.vc[3 * (size_t)A[pick(rng)]];
+					double cx = sp[0], cy = sp[1];
+					std::vector<int32_t> reg;
+					for (int iter = 0; iter < 3; iter++) { /* mean shift toward the part's middle */
+						reg.clear();
+						double sx = 0, sy = 0;
+						for (int32_t v : A) {
+							double dx = s.vc[3 * v] - cx, dy = s.vc[3 * v + 1] - cy;
+							if (dx * dx + dy * dy <= r2) {
+								reg.push_back(v);
+								sx += s.vc[3 * v];
+								sy += s.vc[3 * v + 1];
+							}
+						}
+						if (reg.empty())
+							break;
+						cx = sx / reg.size();
+						cy = sy / reg.size();
+					}
+					if ((int)reg.size() >= p.min_cluster_voxels)
+						hypotheses(mt, mi, s, reg, cands);
+				}
+			}
+		}
+		/* coarse ICP of the best few hypotheses (over all models) on the whole set, scored there */
+		std::stable_sort(cands.begin(), cands.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
+		if (cands.size() > (size_t)p.keep_hypotheses + 2)
+			cands.resize((size_t)p.keep_hypotheses + 2);
+		std::vector<float> cs = centroids(s, A, 1000);
+		size_t ncs = cs.size() / 3;
+		const double tau = std::max(1.0, 0.5 * vox);
+		for (Cand &c : cands) {
+			icp(mt.models[c.model], cs.data(), ncs, 1, c.T, p.icp_iterations, 2 * vox, tau, false);
+			c.score = soft_score(mt.models[c.model], cs.data(), ncs, 1, c.T, tau);
+		}
+		std::stable_sort(cands.begin(), cands.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
+		if (cl_log_get_level() >= CL_LOG_DEBUG)
+			for (size_t k = 0; k < cands.size() && k < 6; k++)
+				cl_debug("match: cluster %d round %d cand %zu: model %d score %.1f of %zu t %.2f %.2f %.2f", ci,
+					 round, k, cands[k].model, cands[k].score, ncs, cands[k].T.t[0], cands[k].T.t[1],
+					 cands[k].T.t[2]);
+		/* the best acceptable of the first few */
+		int chosen = -1;
+		Fine best;
+		for (int k = 0; k < (int)cands.size() && k < 3; k++) {
+			Fine f;
+			refine(mt, cands[k].model, s, cands[k].T, f);
+			cl_debug("match: cluster %d cand %d fine: rms %.3f inliers %d frac %.2f cov %.2f see %.2f cont %.2f z %.2f",
+				 ci, k, f.rms, f.inliers, f.frac, f.vc.coverage(), f.vc.see_frac(), f.vc.cont_frac(), f.vc.min_z);
+			if (f.rms <= p.max_rms_mm && f.vc.coverage() >= p.min_coverage && f.vc.see_frac() <= p.max_see_through &&
+			    f.vc.cont_frac() <= p.max_continuation && std::fabs(f.vc.min_z) <= p.max_lift_mm &&
+			    f.inliers >= 50) {
+				chosen = k;
+				best = std::move(f);
+				break;
+			}
+		}
+		if (chosen < 0) {
+			auto comps = components(s, A, p.min_cluster_voxels);
+			for (auto &c : comps)
+				out->leftovers.push_back(std::move(c));
+			break;
+		}
+		const Model &bm = mt.models[cands[chosen].model];
+		/* voxels this detection explains */
+		Pose Bi = best.T.inverse();
+		std::vector<char> expl(all.size(), 0);
+		int n_expl = 0;
+		for (size_t i = 0; i < all.size(); i++) {
+			if (!active[i])
+				continue;
+			const float *pv = &s.vc[3 * (size_t)all[i]];
+			Vec3 q = Bi * Vec3(pv[0], pv[1], pv[2]);
+			Corr c;
+			if (corr(bm, (float)q[0], (float)q[1], (float)q[2], &c) && c.dist <= std::max(2.0, vox)) {
+				expl[i] = 1;
+				n_expl++;
+			}
+		}
+		/* ambiguity: the best other candidate that is a distinct pose (or another model) explaining the same
+		 * voxels, refined and scored on the same points */
+		double s1 = final_score(bm, s, best.pts, best.T, p.inlier_mm, best.vc), s2 = 0;
+		for (int k = 0; k < (int)cands.size(); k++) {
+			if (k == chosen)
+				continue;
+			const Cand &c = cands[k];
+			const Model &cm = mt.models[c.model];
+			if (c.model == cands[chosen].model && !distinct(bm, c.T, best.T, 3 * M_PI / 180, 2.0))
+				continue;
+			Pose Ci = c.T.inverse();
+			int shared = 0, mine = 0;
+			for (size_t i = 0; i < all.size(); i++) {
+				if (!active[i])
+					continue;
+				const float *pv = &s.vc[3 * (size_t)all[i]];
+				Vec3 q = Ci * Vec3(pv[0], pv[1], pv[2]);
+				Corr cc;
+				if (corr(cm, (float)q[0], (float)q[1], (float)q[2], &cc) && cc.dist <= std::max(2.0, vox)) {
+					mine++;
+					shared += expl[i];
+				}
+			}
+			if (mine == 0 || shared < 0.5 * mine)
+				continue;
+			Pose T2 = c.T;
+			icp(cm, best.pts.data(), best.pts.size() / 3, 2, T2, 6, 1.5, std::max(0.3, p.inlier_mm), false);
+			if (c.model == cands[chosen].model && !distinct(bm, T2, best.T, 3 * M_PI / 180, 2.0))
+				continue;
+			s2 = std::max(s2, final_score(cm, s, best.pts, T2, p.inlier_mm, best.vc));
+			break;
+		}
+		cl_debug("match: cluster %d: s1 %.1f s2 %.1f", ci, s1, s2);
+		cl_detection d{};
+		d.model = cands[chosen].model;
+		Pose TP = nearest_equivalent(bm, s.T_P_Q * best.T, Mat3::Identity());
+		d.T_P_M = tf_from_pose(TP);
+		d.rms_mm = best.rms;
+		d.inlier_frac = best.frac;
+		d.n_inliers = best.inliers;
+		d.coverage = best.vc.coverage();
+		d.margin = s1 > 0 ? std::max(0.0, std::min(1.0, 1 - s2 / s1)) : 0;
+		d.ambiguous = d.margin < p.ambiguity_margin;
+		double cf = std::min(1.0, d.coverage / 0.6) * d.inlier_frac * std::exp(-std::pow(d.rms_mm / (2 * p.max_rms_mm), 2)) *
+			    std::min(1.0, d.margin / (3 * std::max(1e-6, p.ambiguity_margin)));
+		d.confidence = std::max(0.0, std::min(1.0, cf));
+		d.cluster = ci;
+		out->dets.push_back(d);
+		out->scores.push_back(s1);
+		if (n_expl == 0)
+			break;
+		for (size_t i = 0; i < all.size(); i++)
+			if (expl[i])
+				active[i] = 0;
+	}
+}
+
+} // namespace clm

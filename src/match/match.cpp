@@ -1,0 +1,432 @@
+/* The matcher's C interface: models, the run over clusters on a thread pool, merging, JSON. */
+#include "match_private.hpp"
+
+#include "clampless/error.h"
+
+#include <jansson.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cerrno>
+#include <chrono>
+#include <cstdlib>
+#include <cstring>
+#include <new>
+#include <thread>
+
+using namespace clm;
+
+extern "C" {
+
+void cl_match_params_default(cl_match_params *p)
+{
+	if (!p)
+		return;
+	*p = cl_match_params{};
+	p->voxel_mm = 2.0;
+	p->pallet_eps_mm = 0.5;
+	p->pallet_fit_plane = false;
+	p->outlier_ratio = 0.1;
+	p->cluster_radius_mm = 0;
+	p->min_cluster_voxels = 15;
+	p->yaw_steps = 12;
+	p->seeds = 6;
+	p->keep_hypotheses = 3;
+	p->icp_iterations = 10;
+	p->refine_max_points = 6000;
+	p->inlier_mm = 0.5;
+	p->max_rms_mm = 0.2;
+	p->min_coverage = 0.3;
+	p->max_see_through = 0.08;
+	p->max_continuation = 0.6;
+	p->max_lift_mm = 3.0;
+	p->ambiguity_margin = 0.03;
+	p->threads = 2;
+	p->seed = 1;
+}
+
+static int check_params(const cl_match_params *p)
+{
+#define RANGE(f, lo, hi)                                                                                          \
+	if (!(p->f >= (lo) && p->f <= (hi)))                                                                      \
+		return cl_errorf(-CL_ERANGE, "match: params." #f " = %g: expected a value in [%g, %g]", (double)p->f, \
+				 (double)(lo), (double)(hi));
+	RANGE(voxel_mm, 0.2, 50);
+	RANGE(pallet_eps_mm, 0, 100);
+	RANGE(outlier_ratio, 0, 1);
+	RANGE(cluster_radius_mm, 0, 100);
+	RANGE(min_cluster_voxels, 1, 1000000);
+	RANGE(yaw_steps, 0, 360);
+	RANGE(seeds, 0, 1000);
+	RANGE(keep_hypotheses, 1, 100);
+	RANGE(icp_iterations, 0, 1000);
+	RANGE(refine_max_points, 100, 100000000);
+	RANGE(inlier_mm, 0.01, 20);
+	RANGE(max_rms_mm, 0.001, 20);
+	RANGE(min_coverage, 0, 1);
+	RANGE(max_see_through, 0, 1);
+	RANGE(max_continuation, 0, 1);
+	RANGE(max_lift_mm, 0, 10000);
+	RANGE(ambiguity_margin, 0, 1);
+	RANGE(threads, 1, 64);
+#undef RANGE
+	return 0;
+}
+
+int cl_match_symmetry_parse(const char *spec, cl_match_symmetry *out, double (*store)[9])
+{
+	if (!spec || !out || !store)
+		return cl_errorf(-CL_EINVAL, "match: symmetry: NULL argument");
+	*out = cl_match_symmetry{};
+	out->rotations = store;
+	char buf[64];
+	if (strlen(spec) >= sizeof buf)
+		return cl_errorf(-CL_EINVAL, "symmetry '%s': too long", spec);
+	strcpy(buf, spec);
+	char *at = strchr(buf, '@');
+	if (at) {
+		char *e1, *e2, *e3;
+		out->center[0] = strtod(at + 1, &e1);
+		if (*e1 == ',')
+			out->center[1] = strtod(e1 + 1, &e2);
+		if (*e1 != ',' || *e2 != ',')
+			return cl_errorf(-CL_EINVAL, "symmetry '%s': after '@' expected X,Y,Z", spec);
+		out->center[2] = strtod(e2 + 1, &e3);
+		if (*e3 || e3 == e2 + 1 || !std::isfinite(out->center[0] + out->center[1] + out->center[2]))
+			return cl_errorf(-CL_EINVAL, "symmetry '%s': after '@' expected X,Y,Z", spec);
+		*at = 0;
+	}
+	bool flip = false;
+	char *comma = strchr(buf, ',');
+	if (comma) {
+		if (strcmp(comma + 1, "flip") != 0)
+			return cl_errorf(-CL_EINVAL, "symmetry '%s': after ',' expected 'flip'", spec);
+		flip = true;
+		*comma = 0;
+	}
+	std::vector<Mat3> rots;
+	if (!strcmp(buf, "none") || !buf[0]) {
+		rots.push_back(Mat3::Identity());
+	} else {
+		if (!strchr("xyz", buf[0]) || buf[1] != ':')
+			return cl_errorf(-CL_EINVAL, "symmetry '%s': expected none, AXIS:N or AXIS:inf (AXIS x, y or z)", spec);
+		Vec3 a = Vec3::Zero();
+		a[buf[0] - 'x'] = 1;
+		if (!strcmp(buf + 2, "inf")) {
+			out->continuous = true;
+			out->axis[0] = a[0];
+			out->axis[1] = a[1];
+			out->axis[2] = a[2];
+			rots.push_back(Mat3::Identity());
+		} else {
+			char *end;
+			long n = strtol(buf + 2, &end, 10);
+			if (*end || n < 1 || n > 32)
+				return cl_errorf(-CL_EINVAL, "symmetry '%s': the fold must be an integer in [1, 32] or inf", spec);
+			for (long k = 0; k < n; k++)
+				rots.push_back(Mat3(Eigen::AngleAxisd(2 * M_PI * k / n, a)));
+		}
+	}
+	if (flip) {
+		/* 180 degrees about an axis perpendicular to the symmetry axis (x, or z for an x axis) */
+		Vec3 f = out->continuous && out->axis[0] == 1 ? Vec3::UnitZ() : Vec3::UnitX();
+		if (!out->continuous && buf[0] == 'x')
+			f = Vec3::UnitZ();
+		size_t n0 = rots.size();
+		for (size_t k = 0; k < n0; k++)
+			rots.push_back(Mat3(Eigen::AngleAxisd(M_PI, f)) * rots[k]);
+	}
+	int k = 0;
+	for (const Mat3 &R : rots) {
+		if ((R - Mat3::Identity()).norm() < 1e-9)
+			continue;
+		for (int r = 0; r < 3; r++)
+			for (int c = 0; c < 3; c++)
+				store[k][3 * r + c] = R(r, c);
+		k++;
+	}
+	out->n_rotations = k;
+	return 0;
+}
+
+int cl_match_create(const cl_match_params *params, cl_match **out)
+{
+	if (!out)
+		return cl_errorf(-CL_EINVAL, "match: NULL out");
+	*out = nullptr;
+	cl_match_params p;
+	if (params)
+		p = *params;
+	else
+		cl_match_params_default(&p);
+	int rc = check_params(&p);
+	if (rc < 0)
+		return rc;
+	cl_match *m = new (std::nothrow) cl_match;
+	if (!m)
+		return cl_errorf(-ENOMEM, "match: out of memory");
+	m->mt.p = p;
+	*out = m;
+	return 0;
+}
+
+void cl_match_destroy(cl_match *m)
+{
+	delete m;
+}
+
+static int add_model(cl_match *m, const char *name, const cl_match_symmetry *sym, const cl_mesh *mesh,
+		     const cl_cloud *cloud)
+{
+	if (!m || !name)
+		return cl_errorf(-CL_EINVAL, "match: NULL matcher or model name");
+	size_t len = strlen(name);
+	if (len == 0 || len > 63)
+		return cl_errorf(-CL_EINVAL, "match: model name '%s': must be 1 to 63 characters", name);
+	for (const Model &x : m->mt.models)
+		if (x.name == name)
+			return cl_errorf(-CL_EINVAL, "match: model name '%s' is already taken", name);
+	try {
+		Model md;
+		md.name = name;
+		int rc = model_set_symmetry(md, sym);
+		if (rc < 0)
+			return rc;
+		rc = mesh ? model_from_mesh(md, mesh) : model_from_cloud(md, cloud);
+		if (rc < 0)
+			return rc;
+		m->mt.models.push_back(std::move(md));
+	} catch (const std::bad_alloc &) {
+		return cl_errorf(-ENOMEM, "match: model %s: out of memory", name);
+	}
+	return (int)m->mt.models.size() - 1;
+}
+
+int cl_match_add_mesh(cl_match *m, const char *name, const cl_mesh *mesh, const cl_match_symmetry *sym)
+{
+	if (!mesh)
+		return cl_errorf(-CL_EINVAL, "match: model %s: NULL mesh", name ? name : "?");
+	return add_model(m, name, sym, mesh, nullptr);
+}
+
+int cl_match_add_cloud(cl_match *m, const char *name, const cl_cloud *cloud, const cl_match_symmetry *sym)
+{
+	if (!cloud)
+		return cl_errorf(-CL_EINVAL, "match: model %s: NULL cloud", name ? name : "?");
+	return add_model(m, name, sym, nullptr, cloud);
+}
+
+int cl_match_add_file(cl_match *m, const char *name, const char *path, const cl_match_symmetry *sym)
+{
+	if (!m || !path)
+		return cl_errorf(-CL_EINVAL, "match: NULL matcher or path");
+	cl_mesh mesh{};
+	int rc = cl_mesh_read(path, &mesh);
+	if (rc >= 0) {
+		rc = cl_match_add_mesh(m, name, &mesh, sym);
+		cl_mesh_finish(&mesh);
+		return rc;
+	}
+	/* a PLY without faces is a scanned cloud */
+	char first[4] = { 0 };
+	FILE *f = fopen(path, "rb");
+	if (f) {
+		size_t got = fread(first, 1, 3, f);
+		(void)got;
+		fclose(f);
+	}
+	if (memcmp(first, "ply", 3) != 0)
+		return rc;
+	std::string mesh_err = cl_err_msg();
+	cl_cloud cloud{};
+	int rc2 = cl_cloud_read_ply(path, &cloud);
+	if (rc2 < 0) {
+		cl_errorf(rc, "%s", mesh_err.c_str());
+		return rc;
+	}
+	rc2 = cl_match_add_cloud(m, name, &cloud, sym);
+	cl_cloud_finish(&cloud);
+	return rc2;
+}
+
+int cl_match_model_count(const cl_match *m)
+{
+	return m ? (int)m->mt.models.size() : 0;
+}
+
+const char *cl_match_model_name(const cl_match *m, int model)
+{
+	if (!m || model < 0 || model >= (int)m->mt.models.size())
+		return nullptr;
+	return m->mt.models[model].name.c_str();
+}
+
+cl_tf cl_match_canonical(const cl_match *m, int model, const cl_tf *T_P_M)
+{
+	if (!m || !T_P_M || model < 0 || model >= (int)m->mt.models.size())
+		return T_P_M ? *T_P_M : cl_tf_identity();
+	return tf_from_pose(nearest_equivalent(m->mt.models[model], pose_from_tf(*T_P_M), Mat3::Identity()));
+}
+
+int cl_match_pose_error(const cl_match *m, int model, const cl_tf *est, const cl_tf *truth, double *angle,
+			double *trans_mm)
+{
+	if (!m || !est || !truth || model < 0 || model >= (int)m->mt.models.size())
+		return cl_errorf(-CL_EINVAL, "match: pose error: bad model %d or NULL pose", model);
+	double a, t;
+	sym_distance(m->mt.models[model], pose_from_tf(*est), pose_from_tf(*truth), &a, &t);
+	if (angle)
+		*angle = a;
+	if (trans_mm)
+		*trans_mm = t;
+	return 0;
+}
+
+void cl_match_result_finish(cl_match_result *r)
+{
+	if (!r)
+		return;
+	free(r->detections);
+	memset(r, 0, sizeof *r);
+}
+
+static int run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
+{
+	const Matcher &mt = m->mt;
+	Scene s;
+	int rc = scene_build(s, mt.p, cloud);
+	if (rc < 0)
+		return rc;
+	int nc = (int)s.clusters.size();
+	std::vector<ClusterResult> res(nc);
+	std::atomic<int> next(0);
+	auto worker = [&]() {
+		for (;;) {
+			int ci = next.fetch_add(1);
+			if (ci >= nc)
+				break;
+			match_cluster(mt, s, ci, &res[ci]);
+		}
+	};
+	int nt = std::max(1, std::min(mt.p.threads, nc));
+	std::vector<std::thread> th;
+	for (int i = 1; i < nt; i++)
+		th.emplace_back(worker);
+	worker();
+	for (std::thread &t : th)
+		t.join();
+	/* merge: one detection for a part found in two clusters (the one with more inliers) */
+	std::vector<cl_detection> dets;
+	for (const ClusterResult &r : res)
+		for (const cl_detection &d : r.dets)
+			dets.push_back(d);
+	std::vector<char> drop(dets.size(), 0);
+	for (size_t i = 0; i < dets.size(); i++)
+		for (size_t j = i + 1; j < dets.size(); j++) {
+			if (drop[i] || drop[j] || dets[i].model != dets[j].model)
+				continue;
+			double a, t;
+			sym_distance(mt.models[dets[i].model], pose_from_tf(dets[i].T_P_M), pose_from_tf(dets[j].T_P_M), &a, &t);
+			if (a > 5 * M_PI / 180 || t > 4.0)
+				continue;
+			if (dets[j].n_inliers > dets[i].n_inliers)
+				drop[i] = 1;
+			else
+				drop[j] = 1;
+		}
+	std::vector<cl_detection> kept;
+	for (size_t i = 0; i < dets.size(); i++)
+		if (!drop[i])
+			kept.push_back(dets[i]);
+	/* leftovers explained by some detection (a split part's other half) are not unknown */
+	int unknown = 0;
+	const Pose T_Q_P = s.T_P_Q.inverse();
+	for (const ClusterResult &r : res)
+		for (const auto &lv : r.leftovers) {
+			size_t explained = 0;
+			for (int32_t v : lv) {
+				Vec3 p(s.vc[3 * (size_t)v], s.vc[3 * (size_t)v + 1], s.vc[3 * (size_t)v + 2]);
+				for (const cl_detection &d : kept) {
+					Pose T = T_Q_P * pose_from_tf(d.T_P_M);
+					Vec3 q = T.inverse() * p;
+					Corr c;
+					if (corr(mt.models[d.model], (float)q[0], (float)q[1], (float)q[2], &c) &&
+					    c.dist <= std::max(2.0, s.voxel)) {
+						explained++;
+						break;
+					}
+				}
+			}
+			if (explained < lv.size() / 2)
+				unknown++;
+		}
+	out->n_detections = kept.size();
+	if (!kept.empty()) {
+		out->detections = (cl_detection *)malloc(kept.size() * sizeof(cl_detection));
+		if (!out->detections)
+			return cl_errorf(-ENOMEM, "match: out of memory for %zu detections", kept.size());
+		memcpy(out->detections, kept.data(), kept.size() * sizeof(cl_detection));
+	}
+	out->n_clusters = nc;
+	out->unknown_clusters = unknown;
+	out->n_points_used = s.raw.size() / 3;
+	return 0;
+}
+
+int cl_match_run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
+{
+	if (!out)
+		return cl_errorf(-CL_EINVAL, "match: NULL result");
+	memset(out, 0, sizeof *out);
+	if (!m || !cloud)
+		return cl_errorf(-CL_EINVAL, "match: NULL matcher or cloud");
+	if (m->mt.models.empty())
+		return cl_errorf(-CL_ESTATE, "match: no models loaded");
+	if (cloud->n > 0 && !cloud->xyz)
+		return cl_errorf(-CL_EINVAL, "match: cloud of %zu points has no coordinates", cloud->n);
+	auto t0 = std::chrono::steady_clock::now();
+	int rc;
+	try {
+		rc = run(m, cloud, out);
+	} catch (const std::bad_alloc &) {
+		rc = cl_errorf(-ENOMEM, "match: out of memory");
+	}
+	if (rc < 0) {
+		cl_match_result_finish(out);
+		return rc;
+	}
+	out->time_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+	return 0;
+}
+
+char *cl_match_result_json(const cl_match *m, const cl_match_result *r)
+{
+	if (!m || !r)
+		return nullptr;
+	json_t *root = json_object(), *arr = json_array();
+	for (size_t i = 0; i < r->n_detections; i++) {
+		const cl_detection &d = r->detections[i];
+		json_t *o = json_object(), *T = json_array();
+		double m16[16];
+		cl_tf_to_m16(&d.T_P_M, m16);
+		for (int k = 0; k < 16; k++)
+			json_array_append_new(T, json_real(m16[k]));
+		const char *name = cl_match_model_name(m, d.model);
+		json_object_set_new(o, "model", json_string(name ? name : "?"));
+		json_object_set_new(o, "T_P_M", T);
+		json_object_set_new(o, "rms_mm", json_real(d.rms_mm));
+		json_object_set_new(o, "inliers", json_real(d.inlier_frac));
+		json_object_set_new(o, "coverage", json_real(d.coverage));
+		json_object_set_new(o, "confidence", json_real(d.confidence));
+		json_object_set_new(o, "ambiguous", json_boolean(d.ambiguous));
+		json_array_append_new(arr, o);
+	}
+	json_object_set_new(root, "detections", arr);
+	json_object_set_new(root, "unknown_clusters", json_integer(r->unknown_clusters));
+	json_object_set_new(root, "time_ms", json_real(r->time_ms));
+	char *s = json_dumps(root, JSON_REAL_PRECISION(10) | JSON_PRESERVE_ORDER);
+	json_decref(root);
+	return s;
+}
+
+} // extern "C"

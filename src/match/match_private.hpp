@@ -1,0 +1,217 @@
+/* The matcher's insides (C++17, Eigen): model data, the preprocessed scene, ICP, and the per-cluster search.
+ * Not a public interface: include/clampless/match.h is. */
+#ifndef CLAMPLESS_MATCH_PRIVATE_HPP
+#define CLAMPLESS_MATCH_PRIVATE_HPP
+
+#include "clampless/match.h"
+
+#include <Eigen/Dense>
+
+#include <cmath>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace clm {
+
+using Vec3 = Eigen::Vector3d;
+using Mat3 = Eigen::Matrix3d;
+
+/* A rigid transform T_a_b: p_a = R p_b + t. */
+struct Pose {
+	Mat3 R = Mat3::Identity();
+	Vec3 t = Vec3::Zero();
+	Pose inverse() const
+	{
+		Pose o;
+		o.R = R.transpose();
+		o.t = -(o.R * t);
+		return o;
+	}
+	Pose operator*(const Pose &b) const
+	{
+		Pose o;
+		o.R = R * b.R;
+		o.t = R * b.t + t;
+		return o;
+	}
+	Vec3 operator*(const Vec3 &p) const { return R * p + t; }
+};
+
+Pose pose_from_tf(const cl_tf &T);
+cl_tf tf_from_pose(const Pose &P);
+double rot_angle(const Mat3 &R); /* angle of R, [0, pi] */
+Mat3 rot_z(double a);
+/* Re-orthonormalise (drift after many small updates). */
+Mat3 orthonormalize(const Mat3 &R);
+
+/* Closest-sample grid over the model's bounding box plus a margin: for each cell, the index of the model
+ * sample nearest the cell's centre (seeded from the samples, spread by two raster passes), -1 outside the
+ * box. Owns its array. */
+struct ClosestGrid {
+	float ox = 0, oy = 0, oz = 0, cell = 1, inv = 1;
+	int nx = 0, ny = 0, nz = 0;
+	std::vector<int32_t> idx;
+	int32_t lookup(float x, float y, float z) const
+	{
+		float fx = (x - ox) * inv, fy = (y - oy) * inv, fz = (z - oz) * inv;
+		if (!(fx >= 0 && fy >= 0 && fz >= 0))
+			return -1;
+		int ix = (int)fx, iy = (int)fy, iz = (int)fz;
+		if (ix >= nx || iy >= ny || iz >= nz)
+			return -1;
+		return idx[((size_t)iz * ny + iy) * nx + ix];
+	}
+};
+
+/* One way the model rests on the pallet: frame S has z up, the face at z = 0, the centre of mass above the
+ * origin. A resting part is T_P_M = Trans(x, y, 0) Rz(yaw) T_S_M. */
+struct RestFace {
+	Pose T_S_M;
+	double height;      /* top of the part above the face */
+	double top_cx, top_cy; /* centroid of the top-view footprint in S */
+	double top_angle;   /* principal axis of the footprint in S, rad */
+	double aniso;       /* ratio of the footprint's principal extents (>= 1) */
+	double area;        /* supporting face area, mm^2 */
+};
+
+struct Model {
+	std::string name;
+	std::vector<float> pts, nrm; /* dense surface samples with unit outward normals, M */
+	std::vector<float> hm;       /* samples thinned to ~1 per mm^2 for height maps, M */
+	ClosestGrid grid;
+	double lat_mm = 0;           /* lateral slack of a grid lookup (half a cell diagonal + sample spacing) */
+	std::vector<RestFace> faces;
+	Vec3 centroid = Vec3::Zero(); /* of the samples */
+	Mat3 pca = Mat3::Identity();  /* principal axes (columns, largest first, det +1) */
+	Vec3 pca_val = Vec3::Zero();
+	Vec3 com = Vec3::Zero();
+	double radius = 0;            /* max sample distance from centroid */
+	double radius_xy = 0;         /* max over rest faces of the footprint radius */
+	double area = 0;
+	std::vector<Mat3> sym;        /* equivalent rotations about sym_center, identity first */
+	bool sym_cont = false;
+	Vec3 sym_axis = Vec3::UnitZ();
+	Vec3 sym_center = Vec3::Zero();
+};
+
+/* Build a model from samples with normals (M): grid, PCA, thinned height-map samples. faces must be set by
+ * the caller (mesh: planar groups; cloud: normal bins). */
+int model_finish(Model &m, double spacing);
+int model_from_mesh(Model &m, const cl_mesh *mesh);
+int model_from_cloud(Model &m, const cl_cloud *cloud);
+int model_set_symmetry(Model &m, const cl_match_symmetry *sym);
+
+/* The pose T S (S among the model's symmetries, about its centre) whose rotation is nearest to Rref. */
+Pose nearest_equivalent(const Model &m, const Pose &T, const Mat3 &Rref);
+/* Distance between two poses of one model, modulo its symmetry: angle (rad) and translation (mm). */
+void sym_distance(const Model &m, const Pose &a, const Pose &b, double *angle, double *trans);
+
+/* Correspondence of a point q (model frame) on the model: signed point-to-plane distance, the robust
+ * distance used for weights and inlier tests, and the sample normal. False when q is outside the grid. */
+struct Corr {
+	float dpl, dist;
+	const float *n;
+};
+inline bool corr(const Model &m, float qx, float qy, float qz, Corr *c)
+{
+	int32_t i = m.grid.lookup(qx, qy, qz);
+	if (i < 0)
+		return false;
+	const float *s = &m.pts[3 * (size_t)i], *n = &m.nrm[3 * (size_t)i];
+	float dx = qx - s[0], dy = qy - s[1], dz = qz - s[2];
+	float dpl = n[0] * dx + n[1] * dy + n[2] * dz;
+	float de = std::sqrt(dx * dx + dy * dy + dz * dz);
+	float ex = de - (float)m.lat_mm;
+	if (ex < 0)
+		ex = 0;
+	c->dpl = dpl;
+	c->dist = std::sqrt(dpl * dpl + ex * ex);
+	c->n = n;
+	return true;
+}
+
+/* Open-addressing hash from a voxel key to a voxel index. */
+struct VoxHash {
+	std::vector<uint64_t> keys; /* 0 = empty; stored as key + 1 */
+	std::vector<int32_t> vals;
+	uint64_t mask = 0;
+	void reserve(size_t n);
+	/* Index for key, inserting `next` when absent (then *inserted = true). */
+	int32_t insert(uint64_t key, int32_t next, bool *inserted);
+	int32_t find(uint64_t key) const;
+};
+
+inline uint64_t vox_key(int64_t ix, int64_t iy, int64_t iz)
+{
+	const int64_t off = 1 << 20;
+	return (uint64_t)(ix + off) | ((uint64_t)(iy + off) << 21) | ((uint64_t)(iz + off) << 42);
+}
+
+/* The scene after pallet removal, downsampling, outlier removal and clustering. Frame Q: the pallet frame, or
+ * the fitted pallet plane's frame (T_P_Q) when fitting. */
+struct Scene {
+	Pose T_P_Q;
+	double voxel = 2;
+	std::vector<float> raw;       /* kept points (Q), grouped by voxel */
+	std::vector<uint32_t> vstart; /* voxel v's raw points: [vstart[v], vstart[v + 1]) */
+	std::vector<float> vc;        /* voxel centroids */
+	std::vector<int32_t> vix;     /* voxel integer coordinates, 3 per voxel */
+	std::vector<int32_t> vcluster; /* cluster of each voxel, -1 outlier or noise */
+	VoxHash hash;
+	std::vector<std::vector<int32_t>> clusters; /* voxel ids, clusters >= min size, largest first */
+	/* Height map (top view, cell = voxel): highest kept point or pallet point per cell, NaN when none. */
+	double hx0 = 0, hy0 = 0;
+	int hnx = 0, hny = 0;
+	std::vector<float> hmax;
+	float height(int ix, int iy) const
+	{
+		if (ix < 0 || iy < 0 || ix >= hnx || iy >= hny)
+			return NAN;
+		return hmax[(size_t)iy * hnx + ix];
+	}
+};
+
+int scene_build(Scene &s, const cl_match_params &p, const cl_cloud *cloud);
+
+/* ICP (point-to-plane, Tukey-weighted, trimmed at a distance that shrinks from dmax0 to dmax1 over the
+ * iterations) of points (Q, 3 floats each, every `step`-th of n) to the model; T is T_Q_M, updated in place.
+ * planar: only yaw about z and x, y move (a part resting on the pallet). Returns the number of
+ * correspondences of the last iteration. */
+int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
+	bool planar);
+
+/* Soft inlier score: sum over points of max(0, 1 - (d / tau)^2). */
+double soft_score(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau);
+
+/* The checks of a pose against the scene's height map. */
+struct ViewCheck {
+	int footprint = 0, covered = 0, see_through = 0, boundary = 0, continued = 0;
+	double min_z = 0; /* the part's lowest point (Q) */
+	double coverage() const { return footprint ? (double)covered / footprint : 0; }
+	double see_frac() const { return footprint ? (double)see_through / footprint : 1; }
+	double cont_frac() const { return boundary ? (double)continued / boundary : 0; }
+};
+void view_check(const Model &m, const Scene &s, const Pose &T, ViewCheck *out);
+
+struct ClusterResult {
+	std::vector<cl_detection> dets;
+	std::vector<double> scores;                  /* of each detection, for merging */
+	std::vector<std::vector<int32_t>> leftovers; /* unexplained components (voxel ids) */
+};
+
+struct Matcher;
+void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out);
+
+struct Matcher {
+	cl_match_params p;
+	std::vector<Model> models;
+};
+
+} // namespace clm
+
+struct cl_match {
+	clm::Matcher mt;
+};
+
+#endif
