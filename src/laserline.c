@@ -11,8 +11,10 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* Columns handled per pass-1 strip: 5 bytes of state each, 10 KiB of stack, and a 1600-column frame in one. */
+/* Columns handled per pass-1 strip at most (4 bytes of state each on the stack), and the stack bytes for the
+ * strip's block maxima: a 1600x1200 frame (75 blocks of 16 rows) goes in two strips. */
 #define STRIP 2048
+#define BM_BYTES 65536
 /* Candidate peaks kept when a column is scanned for all of them. */
 #define MAX_CANDS 8
 
@@ -173,37 +175,45 @@ static double est_cog(const double *y, int lo, int hi, double t, int base)
 	return sw > 0 ? swi / sw : NAN;
 }
 
-/* ln x for x >= 1, to ~1e-5 relative: exponent from the bits, mantissa m in [1, 2) by
- * ln m = 2 atanh((m - 1) / (m + 1)) to t^7 (t <= 1/3). libm's log costs more than the fit. */
-static inline float fast_ln(float x)
+/* ln y for the fit, from a table at 1/8 count: the rounding (1/16 count at most) is far below a sensor's
+ * noise, and a table lookup is what makes the fit affordable on every column. Filled before main(). */
+#define LN_STEPS 8
+static float ln_table[256 * LN_STEPS + 1];
+
+__attribute__((constructor)) static void fill_ln_table(void)
 {
-	union {
-		float f;
-		uint32_t u;
-	} b = { x };
-	int e = (int)((b.u >> 23) & 255) - 127;
-	b.u = (b.u & 0x7fffffu) | 0x3f800000u;
-	float t = (b.f - 1.0f) / (b.f + 1.0f), t2 = t * t;
-	return (float)e * 0.69314718f + 2.0f * t * (1.0f + t2 * (1.0f / 3 + t2 * (0.2f + t2 * (1.0f / 7))));
+	ln_table[0] = logf(0.5f / LN_STEPS);
+	for (int i = 1; i <= 256 * LN_STEPS; i++)
+		ln_table[i] = logf((float)i / LN_STEPS);
+}
+
+static inline float table_ln(double y)
+{
+	int i = (int)(y * LN_STEPS + 0.5);
+	return ln_table[i > 256 * LN_STEPS ? 256 * LN_STEPS : i];
 }
 
 /* Weighted least squares of ln y = a + b x + c x^2 over the run, weights y^2 (var ln y ~ noise^2 / y^2). */
 static double est_gaussfit(const double *y, int lo, int hi, int r, int base)
 {
-	double s[5] = { 0 }, t[3] = { 0 };
+	double s0 = 0, s1 = 0, s2 = 0, s3 = 0, s4 = 0, t0 = 0, t1 = 0, t2 = 0;
 	int m = 0;
 	for (int i = lo; i <= hi; i++) {
 		double v = y[i - base];
 		if (v <= 0.5)
 			continue;
-		double x = i - r, w = v * v, l = fast_ln((float)v), xp = 1;
-		for (int k = 0; k < 5; k++, xp *= x) {
-			s[k] += w * xp;
-			if (k < 3)
-				t[k] += w * xp * l;
-		}
+		double x = i - r, x2 = x * x, w = v * v, wl = w * table_ln(v), wx = w * x, wx2 = w * x2;
+		s0 += w;
+		s1 += wx;
+		s2 += wx2;
+		s3 += wx2 * x;
+		s4 += wx2 * x2;
+		t0 += wl;
+		t1 += wl * x;
+		t2 += wl * x2;
 		m++;
 	}
+	double s[5] = { s0, s1, s2, s3, s4 }, t[3] = { t0, t1, t2 };
 	if (m < 3)
 		return NAN;
 	/* normal equations [s0 s1 s2; s1 s2 s3; s2 s3 s4] (a b c) = t, by Cramer's rule */
@@ -240,11 +250,22 @@ static int analyse(const cl_laserline_params *P, const line1d *L, int seed_lo, i
 			r = i;
 		}
 	}
+	/* a seed on a flank climbs to the top */
+	for (int k = 0; k < W; k++) {
+		if (r + 1 < n && px(L, r + 1) > vmax)
+			vmax = px(L, ++r);
+		else if (r > 0 && px(L, r - 1) > vmax)
+			vmax = px(L, --r);
+		else
+			break;
+	}
 	/* a flat top (saturation): take the middle of the plateau */
-	int pe = r;
+	int ps = r, pe = r;
+	while (ps > 0 && r - ps < 2 * W && px(L, ps - 1) == vmax)
+		ps--;
 	while (pe + 1 < n && pe - r < 2 * W && px(L, pe + 1) == vmax)
 		pe++;
-	r = (r + pe) / 2;
+	r = (ps + pe) / 2;
 	c->r = r;
 	c->bg = 0;
 	if (vmax < P->min_contrast)
@@ -424,20 +445,37 @@ static int analyse(const cl_laserline_params *P, const line1d *L, int seed_lo, i
 	return 1;
 }
 
-/* Every peak of a line, up to MAX_CANDS, peaks closer than max_half_width counting as one. */
-static int scan_all(const cl_laserline_params *P, const line1d *L, cand *cs)
+/* The block maxima of one line: bm[k * step] is its brightest pixel in [k B, k B + B). */
+typedef struct blocks {
+	const uint8_t *bm;
+	ptrdiff_t step;
+	int nb, B;
+} blocks;
+
+static inline int bmax(const blocks *K, int k)
 {
-	const int n = L->n, W = (int)P->max_half_width;
+	return K->bm[(ptrdiff_t)k * K->step];
+}
+
+/* Every peak of a line, up to MAX_CANDS, in order; peaks closer than max_half_width count as one (the
+ * brighter). Only blocks brighter than the blocks two away by min_contrast are looked at. */
+static int scan_all(const cl_laserline_params *P, const line1d *L, const blocks *K, cand *cs)
+{
+	const int W = (int)P->max_half_width;
 	int k = 0;
-	for (int v = 0; v < n && k < MAX_CANDS; v++) {
-		int x = px(L, v);
-		if (x < P->min_contrast || (v > 0 && px(L, v - 1) > x) || (v + 1 < n && px(L, v + 1) > x))
+	for (int b = 0; b < K->nb && k < MAX_CANDS; b++) {
+		int v = bmax(K, b);
+		if (v < P->min_contrast)
 			continue;
-		int a = px(L, v - W >= 0 ? v - W : 0), b = px(L, v + W < n ? v + W : n - 1);
-		if (x - (a < b ? a : b) < P->min_contrast)
+		int low = 256;
+		if (b >= 2)
+			low = bmax(K, b - 2);
+		if (b + 2 < K->nb && bmax(K, b + 2) < low)
+			low = bmax(K, b + 2);
+		if (low < 256 && v - low < P->min_contrast)
 			continue;
 		cand c;
-		if (!analyse(P, L, v - W / 2, v + W / 2, &c))
+		if (!analyse(P, L, b * K->B, b * K->B + K->B - 1, &c))
 			continue;
 		if (k > 0 && abs(c.r - cs[k - 1].r) < W) {
 			if (c.peak > cs[k - 1].peak)
@@ -445,8 +483,6 @@ static int scan_all(const cl_laserline_params *P, const line1d *L, cand *cs)
 		} else {
 			cs[k++] = c;
 		}
-		if (c.hi > v)
-			v = c.hi;
 	}
 	return k;
 }
@@ -469,25 +505,29 @@ static void store_none(cl_line_point *pt)
 	pt->flags = 0;
 }
 
-/* A line given its pass-1 summary: brightest value m1 in block b1, the next in a block apart, m2 in b2. */
-static void measure(const cl_laserline_params *P, const line1d *L, int B, int m1, int b1, int m2, int b2,
-		    cl_line_point *pt)
+/* A line given its summary: brightest value m1 in block b1, the brightest in a block not next to it m2 in b2
+ * (b2 < 0: none). Stores the brightest peak; MULTI when there are more (resolve() picks among them). */
+static void measure(const cl_laserline_params *P, const line1d *L, const blocks *K, int m1, int b1, int m2,
+		    int b2, cl_line_point *pt)
 {
 	cand c;
 	if (m1 < P->min_contrast) {
 		store_none(pt);
 		return;
 	}
+	const int B = K->B;
 	int ok = analyse(P, L, b1 * B, b1 * B + B - 1, &c);
 	double need = c.bg + (ok && P->multi_ratio * c.peak > P->min_contrast ? P->multi_ratio * c.peak
 									      : P->min_contrast);
 	int scan = b2 >= 0 && m2 >= need;
 	if (ok && !scan) {
-		/* a peak in a block next to the brightest one (up to 2 blocks away) escapes the block summary:
-		 * look at those rows outside the stripe's own run */
-		int a = b1 * B - B, b = b1 * B + 2 * B, mo = 0;
-		if (a < 0)
-			a = 0;
+		/* a peak in the brightest block or a block next to it escapes the block summary: look at the
+		 * rows outside the stripe's own run, in block b1 and in a neighbour bright enough to hold one */
+		int a = b1 * B, b = b1 * B + B, mo = 0;
+		if (b1 > 0 && bmax(K, b1 - 1) >= need)
+			a -= B;
+		if (b1 + 1 < K->nb && bmax(K, b1 + 1) >= need)
+			b += B;
 		if (b > L->n)
 			b = L->n;
 		for (int i = a; i < c.lo - 1; i++)
@@ -498,7 +538,7 @@ static void measure(const cl_laserline_params *P, const line1d *L, int B, int m1
 	}
 	if (scan) {
 		cand cs[MAX_CANDS];
-		int k = scan_all(P, L, cs), best = 0;
+		int k = scan_all(P, L, K, cs), best = 0;
 		for (int i = 1; i < k; i++)
 			if (cs[i].peak > cs[best].peak)
 				best = i;
@@ -514,25 +554,67 @@ static void measure(const cl_laserline_params *P, const line1d *L, int B, int m1
 		store_none(pt);
 }
 
-/* Columns [u0, u0 + w) of the frame: pass 1 (row-major) and the per-column measurement. */
-static void columns(const cl_laserline_params *P, const uint8_t *img, uint32_t height, size_t stride, uint32_t u0, uint32_t w, cl_line_point *pts)
+/* The multi-peak rule for entry i: the peak nearest the line predicted from the nearest found entry on the
+ * left (unambiguous, or already resolved) and the nearest unambiguous one on the right, before `limit`. */
+static void resolve(const cl_laserline_params *P, cl_line_point *pts, int i, int limit, const line1d *L,
+		    const blocks *K)
 {
-	uint8_t bm[STRIP], m1[STRIP], b1[STRIP], m2[STRIP], b2[STRIP];
+	int l = i - 1, r = i + 1;
+	while (l >= 0 && !(pts[l].flags & CL_LINE_FOUND))
+		l--;
+	while (r < limit && (!(pts[r].flags & CL_LINE_FOUND) || (pts[r].flags & CL_LINE_MULTI)))
+		r++;
+	int has_l = l >= 0, has_r = r < limit;
+	if (!has_l && !has_r)
+		return; /* no guide: the brightest, already stored */
+	double pred;
+	if (has_l && has_r)
+		pred = pts[l].pos + (pts[r].pos - pts[l].pos) * (double)(i - l) / (double)(r - l);
+	else
+		pred = has_l ? pts[l].pos : pts[r].pos;
+	cand cs[MAX_CANDS];
+	int k = scan_all(P, L, K, cs), best = -1;
+	double bd = INFINITY;
+	for (int j = 0; j < k; j++) {
+		double d = fabs(cs[j].pos - pred);
+		if (d < bd) {
+			bd = d;
+			best = j;
+		}
+	}
+	if (best >= 0)
+		store(&pts[i], &cs[best], k > 1);
+}
+
+/* Rows per block so that a line has at most 255 blocks. */
+static int block_rows(uint32_t len)
+{
 	int B = 16;
-	while ((height + (uint32_t)B - 1) / (uint32_t)B > 254)
+	while ((len + (uint32_t)B - 1) / (uint32_t)B > 255)
 		B *= 2;
+	return B;
+}
+
+/* Columns [u0, u0 + w) of the frame: pass 1 (row-major: per-block maxima, and the brightest two blocks of
+ * every column), then every column's measurement, then the multi-peak rule. bmimg holds nb x w bytes. */
+static void columns(const cl_laserline_params *P, const uint8_t *img, uint32_t height, size_t stride, uint32_t u0,
+		    uint32_t w, uint8_t *bmimg, cl_line_point *pts)
+{
+	uint8_t m1[STRIP], b1[STRIP], m2[STRIP], b2[STRIP];
+	const int B = block_rows(height);
+	const int nb = (int)((height + (uint32_t)B - 1) / (uint32_t)B);
 	memset(m1, 0, w);
 	memset(m2, 0, w);
 	memset(b1, 0, w);
 	memset(b2, 255, w);
 	for (uint32_t r0 = 0, blk = 0; r0 < height; r0 += (uint32_t)B, blk++) {
 		uint32_t r1 = r0 + (uint32_t)B < height ? r0 + (uint32_t)B : height;
+		uint8_t *restrict bm = bmimg + blk * w;
 		memcpy(bm, img + r0 * stride + u0, w);
 		for (uint32_t r = r0 + 1; r < r1; r++) {
 			const uint8_t *restrict row = img + r * stride + u0;
-			uint8_t *restrict m = bm;
 			for (uint32_t x = 0; x < w; x++)
-				m[x] = row[x] > m[x] ? row[x] : m[x];
+				bm[x] = row[x] > bm[x] ? row[x] : bm[x];
 		}
 		/* keep the brightest block, and the brightest one not next to it */
 		const uint8_t bk = (uint8_t)blk, bprev = (uint8_t)(blk - 1);
@@ -548,73 +630,69 @@ static void columns(const cl_laserline_params *P, const uint8_t *img, uint32_t h
 	}
 	for (uint32_t x = 0; x < w; x++) {
 		line1d L = { img + u0 + x, (ptrdiff_t)stride, (int)height };
+		blocks K = { bmimg + x, (ptrdiff_t)w, nb, B };
 		/* b2 stays 255 (none) only while no second block was ever brighter than zero */
 		int nb2 = b2[x] == 255 && m2[x] == 0 ? -1 : b2[x];
-		measure(P, &L, B, m1[x], b1[x], m2[x], nb2, &pts[x]);
+		measure(P, &L, &K, m1[x], b1[x], m2[x], nb2, &pts[u0 + x]);
 	}
-}
-
-/* A line of the frame, by the same summary computed on the spot (rows are contiguous). */
-static void one_row(const cl_laserline_params *P, const uint8_t *row, uint32_t width, cl_line_point *pt)
-{
-	const int B = 16;
-	int m1 = 0, b1 = 0, m2 = 0, b2 = -1;
-	for (int blk = 0; (uint32_t)(blk * B) < width; blk++) {
-		int end = (blk + 1) * B < (int)width ? (blk + 1) * B : (int)width, v = 0;
-		for (int i = blk * B; i < end; i++)
-			v = row[i] > v ? row[i] : v;
-		int adj = blk > 0 && b1 == blk - 1;
-		if (v > m1) {
-			if (!adj) {
-				m2 = m1;
-				b2 = b1;
-			}
-			m1 = v;
-			b1 = blk;
-		} else if (v > m2 && !adj) {
-			m2 = v;
-			b2 = blk;
-		}
-	}
-	line1d L = { row, 1, (int)width };
-	measure(P, &L, B, m1, b1, m2, b2, pt);
-}
-
-/* The multi-peak rule: a MULTI entry takes the peak nearest the line predicted from its neighbours. */
-static void resolve_multi(const cl_laserline_params *P, const uint8_t *img, uint32_t n, uint32_t len,
-			  size_t stride, int along_rows, cl_line_point *pts)
-{
-	for (uint32_t i = 0; i < n; i++) {
-		if (!(pts[i].flags & CL_LINE_MULTI))
+	for (uint32_t x = 0; x < w; x++) {
+		if (!(pts[u0 + x].flags & CL_LINE_MULTI))
 			continue;
-		int l = (int)i - 1, r = (int)i + 1;
-		while (l >= 0 && !(pts[l].flags & CL_LINE_FOUND))
-			l--;
-		while (r < (int)n && (!(pts[r].flags & CL_LINE_FOUND) || (pts[r].flags & CL_LINE_MULTI)))
-			r++;
-		int has_l = l >= 0, has_r = r < (int)n;
-		/* the left neighbour is only a guide when it is itself unambiguous or already resolved */
-		if (!has_l && !has_r)
-			continue; /* no guide: the brightest, already stored */
-		double pred;
-		if (has_l && has_r)
-			pred = pts[l].pos + (pts[r].pos - pts[l].pos) * (double)((int)i - l) / (double)(r - l);
-		else
-			pred = has_l ? pts[l].pos : pts[r].pos;
-		line1d L = along_rows ? (line1d){ img + i * stride, 1, (int)len }
-				      : (line1d){ img + i, (ptrdiff_t)stride, (int)len };
-		cand cs[MAX_CANDS];
-		int k = scan_all(P, &L, cs), best = -1;
-		double bd = INFINITY;
-		for (int j = 0; j < k; j++) {
-			double d = fabs(cs[j].pos - pred);
-			if (d < bd) {
-				bd = d;
-				best = j;
+		line1d L = { img + u0 + x, (ptrdiff_t)stride, (int)height };
+		blocks K = { bmimg + x, (ptrdiff_t)w, nb, B };
+		resolve(P, pts, (int)(u0 + x), (int)(u0 + w), &L, &K);
+	}
+}
+
+/* Block maxima of a contiguous row; returns their number. */
+static int row_blocks(const uint8_t *row, uint32_t width, int B, uint8_t *rb)
+{
+	int nb = 0;
+	for (uint32_t i0 = 0; i0 < width; i0 += (uint32_t)B, nb++) {
+		uint32_t end = i0 + (uint32_t)B < width ? i0 + (uint32_t)B : width;
+		uint8_t v = 0;
+		for (uint32_t i = i0; i < end; i++)
+			v = row[i] > v ? row[i] : v;
+		rb[nb] = v;
+	}
+	return nb;
+}
+
+/* One crossing per row: the same summary, computed row by row (rows are contiguous). */
+static void rows(const cl_laserline_params *P, const uint8_t *img, uint32_t width, uint32_t height, size_t stride,
+		 cl_line_point *pts)
+{
+	uint8_t rb[256];
+	const int B = block_rows(width);
+	for (uint32_t v = 0; v < height; v++) {
+		const uint8_t *row = img + v * stride;
+		int nb = row_blocks(row, width, B, rb);
+		int m1 = 0, b1 = 0, m2 = 0, b2 = -1;
+		for (int blk = 0; blk < nb; blk++) {
+			int x = rb[blk], adj = blk > 0 && b1 == blk - 1;
+			if (x > m1) {
+				if (!adj) {
+					m2 = m1;
+					b2 = b1;
+				}
+				m1 = x;
+				b1 = blk;
+			} else if (x > m2 && !adj) {
+				m2 = x;
+				b2 = blk;
 			}
 		}
-		if (best >= 0)
-			store(&pts[i], &cs[best], k > 1);
+		line1d L = { row, 1, (int)width };
+		blocks K = { rb, 1, nb, B };
+		measure(P, &L, &K, m1, b1, m2, b2, &pts[v]);
+	}
+	for (uint32_t v = 0; v < height; v++) {
+		if (!(pts[v].flags & CL_LINE_MULTI))
+			continue;
+		const uint8_t *row = img + v * stride;
+		line1d L = { row, 1, (int)width };
+		blocks K = { rb, 1, row_blocks(row, width, B, rb), B };
+		resolve(P, pts, (int)v, (int)height, &L, &K);
 	}
 }
 
@@ -637,14 +715,15 @@ int cl_laserline_extract(const cl_laserline_params *p, const uint8_t *img, uint3
 	out->n = n;
 	out->along_rows = p->along_rows;
 	if (p->along_rows) {
-		for (uint32_t v = 0; v < height; v++)
-			one_row(p, img + v * stride, width, &out->pts[v]);
-		resolve_multi(p, img, n, width, stride, 1, out->pts);
+		rows(p, img, width, height, stride, out->pts);
 	} else {
-		for (uint32_t u0 = 0; u0 < width; u0 += STRIP)
-			columns(p, img, height, stride, u0, width - u0 < STRIP ? width - u0 : STRIP,
-				out->pts + u0);
-		resolve_multi(p, img, n, height, stride, 0, out->pts);
+		/* the strip's block maxima live on the stack: as many columns as BM_BYTES holds */
+		uint8_t bmimg[BM_BYTES];
+		const uint32_t B = (uint32_t)block_rows(height), nb = (height + B - 1) / B;
+		uint32_t sw = BM_BYTES / nb;
+		sw = sw > STRIP ? STRIP : sw & ~63u;
+		for (uint32_t u0 = 0; u0 < width; u0 += sw)
+			columns(p, img, height, stride, u0, width - u0 < sw ? width - u0 : sw, bmimg, out->pts);
 	}
 	return (int)cl_profile_count(out);
 }
