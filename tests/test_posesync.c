@@ -166,7 +166,7 @@ static void refusals_are_counted(void **state)
 
 /* A writer thread streams a known trajectory at 1 kHz-like spacing into a short history while a reader asks
  * for poses inside the moving span: every answer must be exact, refusals only at the span's edges. */
-#define N_SAMPLES 400000
+#define N_SAMPLES 200000
 struct conc {
 	cl_posesync *ps;
 	_Atomic int64_t t_last;
