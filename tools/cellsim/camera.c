@@ -8,10 +8,32 @@
 #include "clampless/error.h"
 #include "clampless/log.h"
 
+#include <arpa/inet.h>
 #include <arv.h>
+#include <errno.h>
 #include <math.h>
+#include <netinet/in.h>
 #include <string.h>
+#include <sys/socket.h>
 #include <time.h>
+#include <unistd.h>
+
+#define GVCP_PORT 3956 /* GigE Vision 2.0, 7.1: the device's control port */
+
+/* Aravis binds the GVCP port with SO_REUSEADDR, so a second fake camera on the same address starts "fine" and
+ * clients reach whichever answers first. Bind without it first: a taken port is then an error. */
+static int gvcp_port_free(const char *address)
+{
+	struct sockaddr_in a = { .sin_family = AF_INET, .sin_port = htons(GVCP_PORT) };
+	if (inet_pton(AF_INET, address, &a.sin_addr) != 1)
+		return 1; /* an interface name: let Aravis resolve it */
+	int fd = socket(AF_INET, SOCK_DGRAM | SOCK_CLOEXEC, 0);
+	if (fd < 0)
+		return 1;
+	int ok = bind(fd, (struct sockaddr *)&a, sizeof a) == 0 || errno != EADDRINUSE;
+	close(fd);
+	return ok;
+}
 
 static struct {
 	ArvGvFakeCamera *gv;
@@ -45,17 +67,17 @@ static void fill(ArvBuffer *buffer, void *data, guint32 exposure_us, guint32 gai
 	(void)exposure_us;
 	(void)gain;
 	struct sim *s = data;
-	size_t size = 0;
-	uint8_t *img = (uint8_t *)arv_buffer_get_data(buffer, &size);
+	/* Aravis 0.8.26 reports size 0 here; the buffer holds the payload of the width, height and format registers */
+	uint8_t *img = (uint8_t *)arv_buffer_get_data(buffer, NULL);
 	gint w = arv_buffer_get_image_width(buffer), h = arv_buffer_get_image_height(buffer);
 	double t_frame = frame_time_mono(buffer) - s->t0_mono, t_start = clock_s(CLOCK_MONOTONIC);
 	atomic_fetch_add(&s->frames, 1);
 	const cl_camera_model *cm = cl_renderer_camera(cam.renderer);
-	if (!img || fmt != ARV_PIXEL_FORMAT_MONO_8 || w != (gint)cm->width || h != (gint)cm->height ||
-	    size < (size_t)w * (size_t)h) {
+	if (!img || w <= 0 || h <= 0)
+		return;
+	if (fmt != ARV_PIXEL_FORMAT_MONO_8 || w != (gint)cm->width || h != (gint)cm->height) {
 		/* a region or format the simulated sensor does not render: a black frame, never garbage */
-		if (img)
-			memset(img, 0, size);
+		memset(img, 0, (size_t)w * (size_t)h * ARV_PIXEL_FORMAT_BIT_PER_PIXEL(fmt) / 8);
 		return;
 	}
 	pthread_mutex_lock(&s->lock);
@@ -92,12 +114,17 @@ int camera_start(struct sim *s)
 	if (!cam.renderer && (r = cl_renderer_create(&s->cam, &s->render, &cam.renderer)) < 0)
 		goto out;
 	cam.scene_version = -1;
+	if (!gvcp_port_free(s->cfg.address)) {
+		r = cl_errorf(-EADDRINUSE, "%s:%d (GigE Vision control) is taken by another camera or cellsim",
+			      s->cfg.address, GVCP_PORT);
+		goto out;
+	}
 	cam.gv = arv_gv_fake_camera_new(s->cfg.address, s->cfg.serial);
 	if (!cam.gv || !arv_gv_fake_camera_is_running(cam.gv)) {
 		if (cam.gv)
 			g_object_unref(cam.gv);
 		cam.gv = NULL;
-		r = cl_errorf(-CL_EIO, "cellsim: the GigE Vision fake camera did not start on %s (port 3956 taken?)",
+		r = cl_errorf(-CL_EIO, "the GigE Vision fake camera did not start on %s (port 3956 taken?)",
 			      s->cfg.address);
 		goto out;
 	}

@@ -18,6 +18,7 @@ static void usage(FILE *f)
 	fprintf(f,
 		"usage: cellsim --config FILE [--scene FILE | --seed N] [--modbus-port P] [--truth FILE] [--report FILE]\n"
 		"               [--control PATH] [--parts N] [--fps F] [--packet-loss R] [--fault NAME]... [--no-camera]\n"
+		"               [--set KEY=VALUE]...\n"
 		"  --config FILE     the cell configuration (config/sim.conf): cell geometry, sim, modbus sections\n"
 		"  --scene FILE      the first pallet from a scene JSON file instead of a random one\n"
 		"  --seed N          seed of the random pallets (default sim.seed)\n"
@@ -27,6 +28,7 @@ static void usage(FILE *f)
 		"  --control PATH    a Unix socket taking fault commands at run time (docs/cellsim.md)\n"
 		"  --fault NAME      switch a fault on from the start: stall, vacuum_loss, camera_stop_mid_sweep, estop\n"
 		"  --no-camera       no GigE Vision camera (Modbus only)\n"
+		"  --set KEY=VALUE   override a configuration key (sim.render.noise_sigma=0, sim.laser_always_on=true)\n"
 		"Prints 'cellsim: ready camera=ADDR serial=S modbus=127.0.0.1:PORT ...' when ready; SIGINT/SIGTERM end it.\n");
 }
 
@@ -39,13 +41,14 @@ int main(int argc, char **argv)
 		{ "control", required_argument, NULL, 'C' },  { "parts", required_argument, NULL, 'n' },
 		{ "fps", required_argument, NULL, 'f' },      { "packet-loss", required_argument, NULL, 'l' },
 		{ "fault", required_argument, NULL, 'F' },    { "no-camera", no_argument, NULL, 'N' },
-		{ "help", no_argument, NULL, 'h' },           { 0 } };
+		{ "set", required_argument, NULL, 'o' },      { "help", no_argument, NULL, 'h' },
+		{ 0 } };
 	const char *config = NULL, *scene = NULL, *report = NULL, *control = NULL, *truth = NULL;
 	long long seed = -1, port = -1, parts = -1;
 	double fps = -1, loss = -1;
 	bool no_camera = false;
-	const char *faults[8];
-	int n_faults = 0;
+	const char *faults[8], *sets[32];
+	int n_faults = 0, n_sets = 0;
 	int c;
 	char *end;
 	while ((c = getopt_long(argc, argv, "h", opts, NULL)) != -1) {
@@ -56,6 +59,10 @@ int main(int argc, char **argv)
 		case 'r': report = optarg; break;
 		case 'C': control = optarg; break;
 		case 'N': no_camera = true; break;
+		case 'o':
+			if (n_sets < 32)
+				sets[n_sets++] = optarg;
+			break;
 		case 'F':
 			if (n_faults < 8)
 				faults[n_faults++] = optarg;
@@ -111,6 +118,9 @@ int main(int argc, char **argv)
 		if (cl_config_override(cfg, ov) < 0)
 			goto err_cfg;
 	}
+	for (int i = 0; i < n_sets; i++)
+		if (cl_config_override(cfg, sets[i]) < 0)
+			goto err_cfg;
 	if (parts >= 0) {
 		snprintf(ov, sizeof ov, "sim.parts=%lld", parts);
 		if (cl_config_override(cfg, ov) < 0)

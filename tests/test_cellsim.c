@@ -1,0 +1,738 @@
+/* cellsim end to end: the program is started on free ports (Modbus on port 0, the GigE Vision camera on
+ * 127.0.0.1) and driven the way the daemon drives a cell: a libmodbus client speaks docs/modbus.md, the Aravis
+ * backend of camera.h receives its frames, the control socket flips the fault switches, and the report it writes
+ * at SIGTERM is checked against what the test did. Tests run in order and share the one simulator. */
+#include <stdarg.h>
+#include <stddef.h>
+#include <setjmp.h>
+#include <cmocka.h>
+
+#include "clampless/camera.h"
+#include "clampless/cell.h"
+#include "clampless/cellmap.h"
+#include "clampless/config.h"
+#include "clampless/error.h"
+#include "clampless/laserline.h"
+#include "clampless/recipe.h"
+#include "clampless/render.h"
+#include "clampless/scene.h"
+#include "clampless/triangulate.h"
+
+#include <errno.h>
+#include <fcntl.h>
+#include <jansson.h>
+#include <math.h>
+#include <modbus.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/file.h>
+#include <sys/socket.h>
+#include <sys/un.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
+
+#define CONFIG "config/sim.conf"
+#define SEED "6"
+
+static struct {
+	int camera; /* cellsim runs its camera (the GigE Vision port was free) */
+	pid_t pid;
+	int out_fd;
+	int port;
+	char dir[32], ctl[64], truth[64], report[64];
+	modbus_t *mb;
+	cl_config *cfg;
+	cl_cell_geometry geo;
+	cl_recipe *recipe;
+	cl_scene *scene; /* the truth */
+	uint16_t seq;
+} T;
+
+static double now_s(void)
+{
+	struct timespec ts;
+	clock_gettime(CLOCK_MONOTONIC, &ts);
+	return ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+static void sleep_ms(int ms)
+{
+	usleep((useconds_t)ms * 1000);
+}
+
+/* ---- the simulator process ---- */
+
+static int start_sim(void)
+{
+	const char *build = getenv("CL_BUILD") ? getenv("CL_BUILD") : "build";
+	char exe[256];
+	snprintf(exe, sizeof exe, "%s/cellsim", build);
+	int p[2];
+	if (pipe(p) < 0)
+		return -1;
+	T.pid = fork();
+	if (T.pid == 0) {
+		dup2(p[1], 1);
+		close(p[0]);
+		execl(exe, exe, "--config", CONFIG, "--modbus-port", "0", "--seed", SEED, "--control", T.ctl, "--truth",
+		      T.truth, "--report", T.report, T.camera ? NULL : "--no-camera", (char *)NULL);
+		fprintf(stderr, "exec %s: %s\n", exe, strerror(errno));
+		_exit(127);
+	}
+	close(p[1]);
+	T.out_fd = p[0];
+	/* the ready line, within 20 s */
+	char line[512];
+	size_t len = 0;
+	double t0 = now_s();
+	while (now_s() - t0 < 20) {
+		struct pollfd pf = { .fd = T.out_fd, .events = POLLIN };
+		if (poll(&pf, 1, 200) <= 0)
+			continue;
+		ssize_t n = read(T.out_fd, line + len, sizeof line - 1 - len);
+		if (n <= 0)
+			break;
+		len += (size_t)n;
+		line[len] = 0;
+		char *r = strstr(line, "cellsim: ready ");
+		char *m = r ? strstr(r, "modbus=127.0.0.1:") : NULL;
+		if (m && strchr(m, '\n')) {
+			T.port = atoi(m + strlen("modbus=127.0.0.1:"));
+			return T.port > 0 ? 0 : -1;
+		}
+	}
+	fprintf(stderr, "cellsim did not get ready: '%.*s'\n", (int)len, line);
+	return -1;
+}
+
+static int mb_connect(void)
+{
+	if (T.mb) {
+		modbus_close(T.mb);
+		modbus_free(T.mb);
+	}
+	T.mb = modbus_new_tcp("127.0.0.1", T.port);
+	modbus_set_slave(T.mb, CL_CELLMAP_UNIT_ID);
+	modbus_set_response_timeout(T.mb, 1, 0);
+	return modbus_connect(T.mb);
+}
+
+static int gvcp_port_busy(void)
+{
+	int s = socket(AF_INET, SOCK_DGRAM, 0);
+	struct sockaddr_in a = { .sin_family = AF_INET, .sin_port = htons(3956) };
+	a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+	int busy = bind(s, (struct sockaddr *)&a, sizeof a) < 0 && errno == EADDRINUSE;
+	close(s);
+	return busy;
+}
+
+static int group_setup(void **state)
+{
+	(void)state;
+	/* the GigE Vision control port 3956 on 127.0.0.1 is one per host: take the tests' lock (test_camera_aravis)
+	 * and wait for the port; a process outside the lock holding it leaves this run without the camera */
+	int fd = open("/tmp/clampless-gige-127.0.0.1.lock", O_RDWR | O_CREAT, 0666);
+	if (fd < 0 || flock(fd, LOCK_EX) < 0)
+		return -1;
+	for (int i = 0; i < 100 && gvcp_port_busy(); i++)
+		sleep_ms(100);
+	T.camera = !gvcp_port_busy();
+	if (!T.camera)
+		fprintf(stderr, "test_cellsim: 127.0.0.1:3956 is held by a process outside the lock: no camera this run\n");
+	snprintf(T.dir, sizeof T.dir, "/tmp/test_cellsim_XXXXXX");
+	if (!mkdtemp(T.dir))
+		return -1;
+	snprintf(T.ctl, sizeof T.ctl, "%s/ctl", T.dir);
+	snprintf(T.truth, sizeof T.truth, "%s/truth.json", T.dir);
+	snprintf(T.report, sizeof T.report, "%s/report.json", T.dir);
+	if (cl_config_load(CONFIG, &T.cfg) < 0 || cl_cell_geometry_from_config(T.cfg, "cell", &T.geo) < 0 ||
+	    cl_recipe_load("config/recipes/demo.json", &T.recipe) < 0) {
+		fprintf(stderr, "%s\n", cl_err_msg());
+		return -1;
+	}
+	if (start_sim() < 0 || mb_connect() < 0)
+		return -1;
+	if (cl_scene_create(T.geo.pallet_size, &T.scene) < 0)
+		return -1;
+	for (int i = 0; i < T.recipe->n_models; i++)
+		if (cl_scene_load_model(T.scene, T.recipe->models[i].name, T.recipe->models[i].file) < 0)
+			return -1;
+	if (cl_scene_read_json(T.scene, T.truth) < 6) {
+		fprintf(stderr, "truth: %s\n", cl_err_msg());
+		return -1;
+	}
+	return 0;
+}
+
+static int group_teardown(void **state)
+{
+	(void)state;
+	if (T.pid > 0) {
+		kill(T.pid, SIGKILL);
+		waitpid(T.pid, NULL, 0);
+	}
+	if (T.mb) {
+		modbus_close(T.mb);
+		modbus_free(T.mb);
+	}
+	unlink(T.truth);
+	unlink(T.report);
+	unlink(T.ctl);
+	rmdir(T.dir);
+	cl_scene_destroy(T.scene);
+	cl_recipe_destroy(T.recipe);
+	cl_config_destroy(T.cfg);
+	return 0;
+}
+
+/* One control-socket command; the reply line. */
+static void ctl(const char *cmd, char *reply, size_t n)
+{
+	int fd = socket(AF_UNIX, SOCK_STREAM, 0);
+	struct sockaddr_un a = { .sun_family = AF_UNIX };
+	snprintf(a.sun_path, sizeof a.sun_path, "%s", T.ctl);
+	assert_int_equal(connect(fd, (struct sockaddr *)&a, sizeof a), 0);
+	char line[256];
+	snprintf(line, sizeof line, "%s\n", cmd);
+	assert_true(write(fd, line, strlen(line)) == (ssize_t)strlen(line));
+	size_t len = 0;
+	while (len < n - 1) {
+		ssize_t r = read(fd, reply + len, n - 1 - len);
+		if (r <= 0)
+			break;
+		len += (size_t)r;
+		if (memchr(reply, '\n', len))
+			break;
+	}
+	reply[len] = 0;
+	close(fd);
+	if (strncmp(reply, "ok", 2))
+		fail_msg("control '%s': %s", cmd, reply);
+}
+
+/* ---- the map ---- */
+
+struct status {
+	uint16_t ir[CL_IR_COUNT];
+	cl_tf pose;
+};
+
+static void status(struct status *st)
+{
+	assert_int_equal(modbus_read_input_registers(T.mb, 0, CL_IR_COUNT, st->ir), CL_IR_COUNT);
+	assert_int_equal(cl_cellmap_get_pose(st->ir + CL_IR_POSE, "pose", &st->pose), 0);
+}
+
+/* Write the whole command block in one FC16, the way docs/modbus.md says; returns its seq. */
+static uint16_t command(int code, double speed, const cl_tf *a, const cl_tf *b, uint16_t seq)
+{
+	uint16_t blk[CL_HR_CMD_NREGS] = { 0 };
+	blk[CL_HR_CMD_CODE] = (uint16_t)code;
+	cl_cellmap_put_f32(blk + CL_HR_CMD_SPEED, (float)speed);
+	cl_tf id = cl_tf_identity();
+	cl_cellmap_put_pose(blk + CL_HR_CMD_POSE_A, a ? a : &id);
+	cl_cellmap_put_pose(blk + CL_HR_CMD_POSE_B, b ? b : &id);
+	blk[CL_HR_CMD_SEQ] = seq;
+	assert_int_equal(modbus_write_registers(T.mb, CL_HR_CMD_FIRST, CL_HR_CMD_NREGS, blk), CL_HR_CMD_NREGS);
+	return seq;
+}
+
+/* A new command: acknowledged by the time the write's reply came (rule 1). Returns the result. */
+static int send_cmd(int code, double speed, const cl_tf *a, const cl_tf *b)
+{
+	struct status st;
+	status(&st);
+	T.seq = cl_cellmap_seq_next(st.ir[CL_IR_ACK_SEQ]);
+	command(code, speed, a, b, T.seq);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_ACK_SEQ], T.seq);
+	return st.ir[CL_IR_RESULT];
+}
+
+static void wait_done(uint16_t seq, double timeout_s)
+{
+	struct status st;
+	double t0 = now_s();
+	do {
+		status(&st);
+		if (st.ir[CL_IR_DONE_SEQ] == seq) {
+			assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_DONE);
+			return;
+		}
+		assert_int_not_equal(st.ir[CL_IR_STATE], CL_STATE_FAULT);
+		sleep_ms(10);
+	} while (now_s() - t0 < timeout_s);
+	fail_msg("seq %u not done within %.1f s (state %u)", seq, timeout_s, st.ir[CL_IR_STATE]);
+}
+
+static void move(int code, const cl_tf *target, double speed)
+{
+	assert_int_equal(send_cmd(code, speed, target, NULL), CL_RESULT_ACCEPTED);
+	wait_done(T.seq, 10);
+}
+
+static int input(int di)
+{
+	uint8_t v[CL_DI_COUNT];
+	assert_int_equal(modbus_read_input_bits(T.mb, 0, CL_DI_COUNT, v), CL_DI_COUNT);
+	return v[di];
+}
+
+static void coil(int c, int on)
+{
+	assert_int_equal(modbus_write_bit(T.mb, c, on), 1);
+}
+
+static void map_and_handshake(void **state)
+{
+	(void)state;
+	struct status st;
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_MAGIC], CL_CELLMAP_MAGIC);
+	assert_int_equal(st.ir[CL_IR_VERSION], CL_CELLMAP_VERSION);
+	assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_IDLE);
+	assert_true(input(CL_DI_PALLET_IN_POS));
+	assert_true(input(CL_DI_ROBOT_READY));
+	assert_false(input(CL_DI_VACUUM_OK));
+	assert_int_equal(st.ir[CL_IR_INPUTS], (1 << CL_DI_PALLET_IN_POS) | (1 << CL_DI_ROBOT_READY));
+	/* home: 400 mm above the pallet's centre, tool down */
+	assert_true(fabs(st.pose.t[2] - (T.geo.T_W_P.t[2] + 400)) < 1e-3);
+	uint32_t t_a = cl_cellmap_get_u32(st.ir + CL_IR_TIME_MS);
+	sleep_ms(50);
+	status(&st);
+	uint32_t t_b = cl_cellmap_get_u32(st.ir + CL_IR_TIME_MS);
+	assert_true(t_b - t_a >= 40 && t_b - t_a < 1000); /* the robot's clock runs in ms */
+
+	/* a straight move: acknowledged before the reply, moving on a straight line, done at the target */
+	cl_tf start = st.pose, target = st.pose;
+	target.t[0] += 100;
+	target.t[1] -= 50;
+	assert_int_equal(send_cmd(CL_CMD_MOVE_LINEAR, 250, &target, NULL), CL_RESULT_ACCEPTED);
+	uint16_t seq = T.seq;
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_MOVING);
+	/* the same block again with the same seq: nothing (rule 2); a new one while moving: BUSY */
+	command(CL_CMD_MOVE_LINEAR, 250, &start, NULL, seq);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_ACK_SEQ], seq);
+	assert_int_equal(st.ir[CL_IR_RESULT], CL_RESULT_ACCEPTED);
+	sleep_ms(150);
+	status(&st);
+	double along = (st.pose.t[0] - start.t[0]) / 100.0;
+	assert_true(along > 0.05 && along < 0.95);
+	assert_true(fabs((start.t[1] - st.pose.t[1]) / 50.0 - along) < 1e-3); /* on the line */
+	assert_int_equal(send_cmd(CL_CMD_MOVE_LINEAR, 250, &start, NULL), CL_RESULT_BUSY);
+	assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_MOVING); /* a rejection changes nothing */
+	wait_done(seq, 5);
+	status(&st);
+	assert_true(cl_tf_dist_between(&st.pose, &target) < 1e-3);
+	/* the done command written again after a "reconnect": still not run twice */
+	assert_int_equal(mb_connect(), 0);
+	uint16_t done = st.ir[CL_IR_DONE_SEQ], ack = st.ir[CL_IR_ACK_SEQ];
+	command(CL_CMD_MOVE_LINEAR, 250, &start, NULL, ack);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_DONE_SEQ], done);
+	assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_DONE);
+	assert_true(cl_tf_dist_between(&st.pose, &target) < 1e-3);
+
+	/* rejections: a zero speed, an unknown code, out of reach, a quaternion that is not unit */
+	assert_int_equal(send_cmd(CL_CMD_MOVE_LINEAR, 0, &start, NULL), CL_RESULT_BAD_ARG);
+	assert_int_equal(send_cmd(77, 100, &start, NULL), CL_RESULT_UNKNOWN_CMD);
+	cl_tf far = start;
+	far.t[0] = 5000;
+	assert_int_equal(send_cmd(CL_CMD_MOVE_TO, 100, &far, NULL), CL_RESULT_UNREACHABLE);
+	uint16_t blk[CL_HR_CMD_NREGS] = { 0 };
+	blk[CL_HR_CMD_CODE] = CL_CMD_MOVE_TO;
+	cl_cellmap_put_f32(blk + CL_HR_CMD_SPEED, 100);
+	cl_cellmap_put_pose(blk + CL_HR_CMD_POSE_A, &start);
+	cl_cellmap_put_f32(blk + CL_HR_CMD_POSE_A + 6, 2.0f); /* qw = 2 */
+	status(&st);
+	blk[CL_HR_CMD_SEQ] = T.seq = cl_cellmap_seq_next(st.ir[CL_IR_ACK_SEQ]);
+	assert_int_equal(modbus_write_registers(T.mb, 0, CL_HR_CMD_NREGS, blk), CL_HR_CMD_NREGS);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_RESULT], CL_RESULT_BAD_ARG);
+	/* outside the map: an exception, not a crash */
+	uint16_t r[4];
+	assert_int_equal(modbus_read_input_registers(T.mb, CL_IR_COUNT, 4, r), -1);
+	assert_int_equal(mb_connect(), 0);
+
+	/* ABORT mid-motion: stops there, the aborted command never done */
+	assert_int_equal(send_cmd(CL_CMD_MOVE_LINEAR, 100, &start, NULL), CL_RESULT_ACCEPTED);
+	uint16_t moving = T.seq;
+	sleep_ms(100);
+	assert_int_equal(send_cmd(CL_CMD_ABORT, 1, NULL, NULL), CL_RESULT_ACCEPTED);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_DONE_SEQ], T.seq);
+	assert_int_not_equal(st.ir[CL_IR_DONE_SEQ], moving);
+	cl_tf stopped = st.pose;
+	sleep_ms(100);
+	status(&st);
+	assert_true(cl_tf_dist_between(&st.pose, &stopped) < 1e-6);
+	assert_true(cl_tf_dist_between(&st.pose, &start) > 10);
+	move(CL_CMD_HOME, NULL, 1000);
+}
+
+/* ---- pick and place ---- */
+
+/* The flange pose that puts the cup on grasp g of part i: T_W_P * T_P_M * T_M_G * inv(T_T_G), shifted back
+ * along the cup's axis by `back` mm. */
+static cl_tf flange_for(const cl_tf *T_P_G, double back)
+{
+	cl_tf T_P_Gb = *T_P_G;
+	for (int k = 0; k < 3; k++)
+		T_P_Gb.t[k] -= back * T_P_G->r[3 * k + 2];
+	cl_tf T_W_G = cl_tf_mul(&T.geo.T_W_P, &T_P_Gb), T_G_T = cl_tf_inv(&T.geo.T_T_G);
+	return cl_tf_mul(&T_W_G, &T_G_T);
+}
+
+/* A part of `model` (or any) lying so that one of its grasps points the cup straight down; skip parts in *used. */
+static int graspable(int *grasp_step, int *grasp_index, cl_tf *T_P_G, int skip)
+{
+	for (int i = 0; i < T.scene->n_parts; i++) {
+		if (i == skip)
+			continue;
+		int rm = cl_recipe_model_index(T.recipe, T.scene->models[T.scene->parts[i].model].name);
+		for (int st = 0; st < T.recipe->n_steps; st++) {
+			if (T.recipe->steps[st].model != rm)
+				continue;
+			for (int g = 0; g < T.recipe->steps[st].n_grasps; g++) {
+				cl_tf C = cl_tf_mul(&T.scene->parts[i].T_P_M, &T.recipe->steps[st].grasps[g].T_M_G);
+				if (C.r[8] < -0.999) {
+					*grasp_step = st;
+					*grasp_index = g;
+					*T_P_G = C;
+					return i;
+				}
+			}
+		}
+	}
+	return -1;
+}
+
+static int picked_part = -1;
+
+static void pick_and_place(void **state)
+{
+	(void)state;
+	int st, g;
+	cl_tf T_P_G;
+	int part = graspable(&st, &g, &T_P_G, -1);
+	assert_true(part >= 0);
+	picked_part = part;
+	/* a miss first: 5 mm beside the grasp, the vacuum never comes */
+	cl_tf miss = T_P_G;
+	miss.t[0] += 5;
+	cl_tf above = flange_for(&miss, 60), at = flange_for(&miss, 0);
+	move(CL_CMD_MOVE_TO, &above, 1500);
+	move(CL_CMD_MOVE_LINEAR, &at, 500);
+	coil(CL_COIL_VACUUM, 1);
+	sleep_ms(150);
+	assert_false(input(CL_DI_VACUUM_OK));
+	coil(CL_COIL_VACUUM, 0);
+	/* the grasp itself */
+	above = flange_for(&T_P_G, 60);
+	at = flange_for(&T_P_G, 0);
+	move(CL_CMD_MOVE_LINEAR, &above, 500);
+	move(CL_CMD_MOVE_LINEAR, &at, 200);
+	coil(CL_COIL_VACUUM, 1);
+	double t0 = now_s();
+	while (!input(CL_DI_VACUUM_OK) && now_s() - t0 < 1)
+		sleep_ms(5);
+	assert_true(input(CL_DI_VACUUM_OK));
+	assert_true(now_s() - t0 >= 0.04); /* sim.vacuum_delay_ms = 50 */
+	move(CL_CMD_MOVE_LINEAR, &above, 500);
+	/* to the recipe's place pose: T_W_A * T_A_M * T_M_G * inv(T_T_G) */
+	const cl_recipe_step *step = &T.recipe->steps[st];
+	cl_tf T_W_M = cl_tf_mul(&T.geo.T_W_A, &step->T_A_M), T_W_G = cl_tf_mul(&T_W_M, &step->grasps[g].T_M_G);
+	cl_tf T_G_T = cl_tf_inv(&T.geo.T_T_G), place = cl_tf_mul(&T_W_G, &T_G_T), place_above = place;
+	place_above.t[2] += 60;
+	move(CL_CMD_MOVE_TO, &place_above, 1500);
+	move(CL_CMD_MOVE_LINEAR, &place, 200);
+	coil(CL_COIL_VACUUM, 0);
+	assert_false(input(CL_DI_VACUUM_OK));
+	move(CL_CMD_MOVE_LINEAR, &place_above, 500);
+}
+
+/* ---- faults ---- */
+
+static void faults(void **state)
+{
+	(void)state;
+	char reply[512];
+	struct status st;
+	/* stall: the pose freezes and the robot stays MOVING; released, it finishes */
+	move(CL_CMD_HOME, NULL, 1500);
+	status(&st);
+	cl_tf target = st.pose;
+	target.t[1] += 120;
+	assert_int_equal(send_cmd(CL_CMD_MOVE_LINEAR, 300, &target, NULL), CL_RESULT_ACCEPTED);
+	uint16_t seq = T.seq;
+	sleep_ms(100);
+	ctl("stall on", reply, sizeof reply);
+	status(&st);
+	cl_tf frozen = st.pose;
+	sleep_ms(200);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_MOVING);
+	assert_true(cl_tf_dist_between(&st.pose, &frozen) < 1e-6);
+	assert_true(cl_tf_dist_between(&st.pose, &target) > 10);
+	ctl("stall off", reply, sizeof reply);
+	wait_done(seq, 5);
+
+	/* a dropped connection: requests fail, reconnects are refused for 300 ms, then the robot is where it was */
+	ctl("drop_modbus 300", reply, sizeof reply);
+	sleep_ms(50);
+	uint16_t r[CL_IR_COUNT];
+	assert_int_equal(modbus_read_input_registers(T.mb, 0, CL_IR_COUNT, r), -1);
+	double t0 = now_s();
+	int ok = -1;
+	while (now_s() - t0 < 3 && ok < 0) {
+		if (mb_connect() == 0)
+			ok = modbus_read_input_registers(T.mb, 0, CL_IR_COUNT, r);
+		if (ok < 0)
+			sleep_ms(50);
+	}
+	assert_int_equal(ok, CL_IR_COUNT);
+	assert_true(now_s() - t0 > 0.2);
+	assert_int_equal(r[CL_IR_DONE_SEQ], seq); /* the handshake state survives the connection */
+
+	/* e-stop: FAULT, motions refused, RESET refused until released */
+	ctl("estop on", reply, sizeof reply);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_FAULT);
+	assert_int_equal(st.ir[CL_IR_FAULT], CL_FAULT_ESTOP);
+	assert_true(input(CL_DI_ESTOP));
+	assert_false(input(CL_DI_ROBOT_READY));
+	assert_int_equal(send_cmd(CL_CMD_HOME, 500, NULL, NULL), CL_RESULT_NOT_READY);
+	assert_int_equal(send_cmd(CL_CMD_RESET, 1, NULL, NULL), CL_RESULT_NOT_READY);
+	ctl("estop off", reply, sizeof reply);
+	assert_int_equal(send_cmd(CL_CMD_RESET, 1, NULL, NULL), CL_RESULT_ACCEPTED);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_IDLE);
+	assert_int_equal(st.ir[CL_IR_DONE_SEQ], T.seq);
+
+	/* the watchdog: no heartbeat for 150 ms -> safe state (conveyor and laser off, vacuum kept) */
+	coil(CL_COIL_LASER, 1);
+	assert_int_equal(modbus_write_register(T.mb, CL_HR_WATCHDOG_MS, 150), 1);
+	sleep_ms(300);
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_STATE], CL_STATE_FAULT);
+	assert_int_equal(st.ir[CL_IR_FAULT], CL_FAULT_WATCHDOG);
+	assert_false(st.ir[CL_IR_OUTPUTS] & (1 << CL_COIL_LASER));
+	assert_int_equal(modbus_write_register(T.mb, CL_HR_WATCHDOG_MS, 0), 1);
+	assert_int_equal(send_cmd(CL_CMD_RESET, 1, NULL, NULL), CL_RESULT_ACCEPTED);
+
+	/* vacuum lost mid-transfer: the part drops, FAULT VACUUM_LOST, the move never done */
+	int step, g;
+	cl_tf T_P_G;
+	int part = graspable(&step, &g, &T_P_G, picked_part);
+	assert_true(part >= 0);
+	cl_tf above = flange_for(&T_P_G, 60), at = flange_for(&T_P_G, 0);
+	move(CL_CMD_MOVE_TO, &above, 1500);
+	move(CL_CMD_MOVE_LINEAR, &at, 500);
+	coil(CL_COIL_VACUUM, 1);
+	sleep_ms(100);
+	assert_true(input(CL_DI_VACUUM_OK));
+	ctl("vacuum_loss on", reply, sizeof reply);
+	cl_tf high = above;
+	high.t[2] += 150;
+	assert_int_equal(send_cmd(CL_CMD_MOVE_LINEAR, 300, &high, NULL), CL_RESULT_ACCEPTED);
+	seq = T.seq;
+	t0 = now_s();
+	do {
+		status(&st);
+		sleep_ms(10);
+	} while (st.ir[CL_IR_STATE] != CL_STATE_FAULT && now_s() - t0 < 3);
+	assert_int_equal(st.ir[CL_IR_FAULT], CL_FAULT_VACUUM_LOST);
+	assert_int_not_equal(st.ir[CL_IR_DONE_SEQ], seq);
+	assert_false(input(CL_DI_VACUUM_OK));
+	coil(CL_COIL_VACUUM, 0);
+	assert_int_equal(send_cmd(CL_CMD_RESET, 1, NULL, NULL), CL_RESULT_ACCEPTED);
+	move(CL_CMD_HOME, NULL, 1500);
+
+	/* control errors are replies, not crashes */
+	int fd = socket(AF_UNIX, SOCK_STREAM, 0);
+	struct sockaddr_un a = { .sun_family = AF_UNIX };
+	snprintf(a.sun_path, sizeof a.sun_path, "%s", T.ctl);
+	assert_int_equal(connect(fd, (struct sockaddr *)&a, sizeof a), 0);
+	assert_true(write(fd, "warp 9\n", 7) == 7);
+	ssize_t n = read(fd, reply, sizeof reply - 1);
+	assert_true(n > 0);
+	reply[n] = 0;
+	assert_non_null(strstr(reply, "error unknown command"));
+	close(fd);
+}
+
+/* ---- the camera ---- */
+
+static int next_frame(cl_camera *cam, cl_frame *f, int timeout_ms)
+{
+	return cl_camera_next(cam, f, timeout_ms);
+}
+
+static void camera_frames(void **state)
+{
+	(void)state;
+	if (!T.camera) {
+		print_message("skipped: another process holds the GigE Vision port 127.0.0.1:3956\n");
+		skip();
+	}
+	char reply[512];
+	cl_camera *cam;
+	if (cl_camera_open("aravis", T.cfg, "camera", &cam) < 0)
+		fail_msg("camera: %s", cl_err_msg());
+	if (cl_camera_start(cam) < 0)
+		fail_msg("camera start: %s", cl_err_msg());
+	/* the flange over the pallet for a line at x = 200 on the pallet top, and the laser on */
+	cl_tf T_P_T = { .r = { 1, 0, 0, 0, -1, 0, 0, 0, -1 }, .t = { 200 - 80 - 250 * tan(M_PI / 6), 130, 300 } };
+	cl_tf T_W_T = cl_tf_mul(&T.geo.T_W_P, &T_P_T);
+	move(CL_CMD_MOVE_TO, &T_W_T, 1500);
+	coil(CL_COIL_LASER, 1);
+	sleep_ms(100);
+	cl_camera_model cm;
+	cl_camera_model_default_cell(&cm);
+	cl_tf T_P_L = cl_render_laser_pose(&T.geo.T_W_P, &T_W_T, &T.geo.T_T_L);
+	cl_plane plane = cl_plane_from_tf(&T_P_L);
+	cl_laserline_params lp = cl_laserline_params_default();
+	lp.along_rows = 1;
+	cl_profile prof;
+	assert_int_equal(cl_profile_init(&prof, 1200), 0);
+	int good = 0;
+	for (int k = 0; k < 10; k++) {
+		cl_frame f;
+		int r = next_frame(cam, &f, 2000);
+		if (r < 0)
+			fail_msg("frame %d: %s", k, cl_err_msg());
+		assert_int_equal(f.width, 1600);
+		assert_int_equal(f.height, 1200);
+		int n = cl_laserline_extract(&lp, f.data, f.width, f.height, f.stride, &prof);
+		cl_camera_release(cam, &f);
+		/* triangulated with the plane of the pose the robot holds: on the pallet top (z = 0) or a part */
+		int on_pallet = 0, found = 0;
+		for (uint32_t v = 0; v < prof.n; v++) {
+			if (!(prof.pts[v].flags & CL_LINE_FOUND))
+				continue;
+			double p[3];
+			if (cl_triangulate_pixel(&cm, &plane, prof.pts[v].pos, v, p, NULL) < 0)
+				continue;
+			found++;
+			on_pallet += fabs(p[2]) < 0.1;
+		}
+		print_message("frame %d: %d rows, %d triangulated, %d on the pallet\n", k, n, found, on_pallet);
+		if (n > 900 && on_pallet > 0.5 * found)
+			good++;
+	}
+	assert_true(good >= 8);
+	/* laser off: frames without a line */
+	coil(CL_COIL_LASER, 0);
+	sleep_ms(100);
+	cl_frame f;
+	for (int k = 0; k < 3; k++) {
+		assert_int_equal(next_frame(cam, &f, 2000), 0);
+		int n = cl_laserline_extract(&lp, f.data, f.width, f.height, f.stride, &prof);
+		cl_camera_release(cam, &f);
+		if (k == 2)
+			assert_int_equal(n, 0);
+	}
+	/* the camera stopped by the fault switch: no more frames; started again, the backend reopens it */
+	ctl("camera_stop now", reply, sizeof reply);
+	int r = 0;
+	for (int k = 0; k < 5 && r == 0; k++) {
+		r = next_frame(cam, &f, 1000);
+		if (r == 0)
+			cl_camera_release(cam, &f);
+	}
+	assert_true(r == -CL_EIO || r == -CL_ETIMEOUT);
+	ctl("camera_start", reply, sizeof reply);
+	cl_camera_stop(cam);
+	r = -1;
+	for (int k = 0; k < 20 && r < 0; k++) {
+		r = cl_camera_start(cam);
+		if (r < 0)
+			sleep_ms(250);
+	}
+	assert_int_equal(r, 0);
+	assert_int_equal(next_frame(cam, &f, 3000), 0);
+	cl_camera_release(cam, &f);
+	cl_camera_stats stats;
+	cl_camera_stats_get(cam, &stats);
+	assert_true(stats.complete >= 14);
+	cl_profile_finish(&prof);
+	cl_camera_close(cam);
+}
+
+/* ---- the report ---- */
+
+static void report_at_exit(void **state)
+{
+	(void)state;
+	kill(T.pid, SIGTERM);
+	int wst;
+	assert_int_equal(waitpid(T.pid, &wst, 0), T.pid);
+	T.pid = 0;
+	assert_true(WIFEXITED(wst));
+	assert_int_equal(WEXITSTATUS(wst), 0);
+	json_error_t e;
+	json_t *root = json_load_file(T.report, 0, &e);
+	if (!root)
+		fail_msg("%s:%d: %s", T.report, e.line, e.text);
+	json_t *sum = json_object_get(root, "summary");
+	assert_int_equal(json_integer_value(json_object_get(sum, "picked")), 2);
+	assert_int_equal(json_integer_value(json_object_get(sum, "placed")), 1);
+	assert_int_equal(json_integer_value(json_object_get(sum, "dropped")), 1);
+	assert_true(json_integer_value(json_object_get(sum, "pick_failed")) >= 1);
+	/* a perfect grasp and place, through float32 poses on the wire */
+	double mm = json_number_value(json_object_get(sum, "place_err_mm_max"));
+	double deg = json_number_value(json_object_get(sum, "place_err_deg_max"));
+	print_message("place error %.5f mm, %.5f deg\n", mm, deg);
+	assert_true(mm < 0.01);
+	assert_true(deg < 0.01);
+	json_t *ev = json_object_get(root, "events");
+	size_t i;
+	json_t *x;
+	int places = 0;
+	json_array_foreach(ev, i, x) {
+		if (strcmp(json_string_value(json_object_get(x, "event")), "place"))
+			continue;
+		places++;
+		assert_int_equal(json_integer_value(json_object_get(x, "part")), picked_part);
+		assert_int_equal(json_array_size(json_object_get(x, "T_A_M")), 16);
+	}
+	assert_int_equal(places, 1);
+	json_t *camj = json_object_get(root, "camera");
+	if (T.camera)
+		assert_true(json_integer_value(json_object_get(camj, "frames_with_laser")) >= 10);
+	print_message("camera: %lld frames, render %.2f ms mean, %.2f ms max, %lld late\n",
+		      json_integer_value(json_object_get(camj, "frames")),
+		      json_number_value(json_object_get(camj, "render_ms_mean")),
+		      json_number_value(json_object_get(camj, "render_ms_max")),
+		      json_integer_value(json_object_get(camj, "late")));
+	json_decref(root);
+	/* and the human summary on stdout */
+	char buf[8192];
+	size_t len = 0;
+	ssize_t n;
+	while ((n = read(T.out_fd, buf + len, sizeof buf - 1 - len)) > 0)
+		len += (size_t)n;
+	buf[len] = 0;
+	assert_non_null(strstr(buf, "cellsim report:"));
+	assert_non_null(strstr(buf, "place error"));
+}
+
+int main(void)
+{
+	const struct CMUnitTest tests[] = {
+		cmocka_unit_test(map_and_handshake),
+		cmocka_unit_test(pick_and_place),
+		cmocka_unit_test(faults),
+		cmocka_unit_test(camera_frames),
+		cmocka_unit_test(report_at_exit),
+	};
+	return cmocka_run_group_tests(tests, group_setup, group_teardown);
+}
