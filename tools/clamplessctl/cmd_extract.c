@@ -11,6 +11,7 @@
 #include <math.h>
 #include <stdio.h>
 #include <string.h>
+#include <time.h>
 
 static void usage(FILE *f)
 {
@@ -79,8 +80,12 @@ int cmd_extract(int argc, char **argv)
 	}
 	cl_profile prof;
 	int rc = cl_profile_init(&prof, p.along_rows ? img.height : img.width);
+	struct timespec t0, t1;
+	clock_gettime(CLOCK_MONOTONIC, &t0);
 	if (rc == 0)
 		rc = cl_laserline_extract(&p, img.data, img.width, img.height, img.stride, &prof);
+	clock_gettime(CLOCK_MONOTONIC, &t1);
+	double ms = (t1.tv_sec - t0.tv_sec) * 1e3 + (t1.tv_nsec - t0.tv_nsec) * 1e-6;
 	if (rc < 0) {
 		fprintf(stderr, "clamplessctl extract: %s: %s\n", in, cl_err_msg());
 		cl_profile_finish(&prof);
@@ -112,8 +117,8 @@ int cmd_extract(int argc, char **argv)
 		fprintf(stderr, "clamplessctl extract: %s: write failed\n", out_path ? out_path : "stdout");
 		rc = 1;
 	} else {
-		cl_info("extract: %s: %ux%u, line in %d of %u %s", in, img.width, img.height, found, prof.n,
-			p.along_rows ? "rows" : "columns");
+		cl_info("extract: %s: %ux%u, line in %d of %u %s, %.3f ms (%s)", in, img.width, img.height, found,
+			prof.n, p.along_rows ? "rows" : "columns", ms, cl_laserline_estimator_name(p.estimator));
 		rc = 0;
 	}
 	cl_profile_finish(&prof);
