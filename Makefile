@@ -97,6 +97,11 @@ $(BUILD)/bench/%: $(BUILD)/tools/bench/%.cpp.o $(LIB)
 
 # test_camera_v4l2 counts allocations on the acquisition path.
 TEST_LDFLAGS_test_camera_v4l2 := -Wl,--wrap=malloc -Wl,--wrap=calloc -Wl,--wrap=realloc
+# test_triangulate, test_ringbuf and test_posesync count allocations on the acquisition path.
+WRAP_ALLOC := -Wl,--wrap=malloc -Wl,--wrap=calloc -Wl,--wrap=realloc -Wl,--wrap=aligned_alloc
+TEST_LDFLAGS_test_triangulate := $(WRAP_ALLOC)
+TEST_LDFLAGS_test_ringbuf := $(WRAP_ALLOC)
+TEST_LDFLAGS_test_posesync := $(WRAP_ALLOC)
 $(BUILD)/tests/%: $(BUILD)/tests/%.c.o $(TEST_HELPERS) $(LIB)
 	@mkdir -p $(dir $@)
 	@echo "  LD    $@"
@@ -164,7 +169,7 @@ tsan: deps
 	  $(TSAN_OBJ) $(patsubst %,build-tsan/tests/%.c.o,$(TSAN_TESTS))
 	@for t in $(TSAN_TESTS); do echo "  LD    build-tsan/tests/$$t"; \
 	  $(CXX) -fsanitize=thread -pthread build-tsan/tests/$$t.c.o $(TSAN_OBJ) $(LDLIBS) \
-	    $(shell pkg-config --libs $(TEST_PKGS) 2>/dev/null) -o build-tsan/tests/$$t || exit 1; done
+	    $(shell pkg-config --libs $(TEST_PKGS) 2>/dev/null) $(WRAP_ALLOC) -o build-tsan/tests/$$t || exit 1; done
 	@for t in $(TSAN_TESTS); do echo "== build-tsan/tests/$$t"; \
 	  CL_RINGBUF_ITEMS=2000000 TSAN_OPTIONS="halt_on_error=1" build-tsan/tests/$$t || exit 1; done
 

@@ -21,6 +21,34 @@
 #define assert_near(a, b, tol) assert_true(fabs((double)(a) - (double)(b)) <= (tol))
 #define MS 1000000ll
 
+/* Allocation counter: the Makefile links this test with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,
+ * --wrap=aligned_alloc, so every allocation made by the library's code passes here. */
+static int n_alloc;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t n, size_t m);
+void *__real_realloc(void *p, size_t n);
+void *__real_aligned_alloc(size_t a, size_t n);
+void *__wrap_malloc(size_t n)
+{
+	n_alloc++;
+	return __real_malloc(n);
+}
+void *__wrap_calloc(size_t n, size_t m)
+{
+	n_alloc++;
+	return __real_calloc(n, m);
+}
+void *__wrap_realloc(void *p, size_t n)
+{
+	n_alloc++;
+	return __real_realloc(p, n);
+}
+void *__wrap_aligned_alloc(size_t a, size_t n)
+{
+	n_alloc++;
+	return __real_aligned_alloc(a, n);
+}
+
 static const double Z[3] = { 0, 0, 1 };
 
 static cl_tf pose(double yaw_deg, double x, double y, double z)
@@ -31,12 +59,14 @@ static cl_tf pose(double yaw_deg, double x, double y, double z)
 
 static cl_posesync *make(uint32_t cap, int64_t gap)
 {
+	int before = n_alloc;
 	cl_posesync_params p;
 	cl_posesync_params_default(&p);
 	p.capacity = cap;
 	p.max_gap_ns = gap;
 	cl_posesync *ps;
 	assert_int_equal(cl_posesync_create(&p, &ps), 0);
+	assert_true(n_alloc > before); /* the counter sees the library's allocations */
 	return ps;
 }
 
@@ -52,6 +82,7 @@ static void at_and_between_samples(void **state)
 		assert_int_equal(cl_posesync_push(ps, 1000 * MS + i * 10 * MS, &T), 0);
 	}
 	cl_tf got;
+	int a0 = n_alloc;
 	/* at a sample: that sample */
 	for (int i = 0; i < 10; i++) {
 		double t[3] = { 100 + i, 50, 300 };
@@ -70,6 +101,7 @@ static void at_and_between_samples(void **state)
 		assert_near(cl_tf_angle_between(&got, &want), 0, 1e-9);
 		assert_near(cl_tf_dist_between(&got, &want), 0, 1e-9);
 	}
+	assert_int_equal(n_alloc, a0); /* lookups allocate nothing */
 	cl_posesync_stats st;
 	cl_posesync_get_stats(ps, &st);
 	assert_int_equal(st.samples, 10);

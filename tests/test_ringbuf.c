@@ -17,6 +17,34 @@
 #include <stdlib.h>
 #include <string.h>
 
+/* Allocation counter: the Makefile links this test with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,
+ * --wrap=aligned_alloc, so every allocation made by the library's code passes here. */
+static int n_alloc;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t n, size_t m);
+void *__real_realloc(void *p, size_t n);
+void *__real_aligned_alloc(size_t a, size_t n);
+void *__wrap_malloc(size_t n)
+{
+	n_alloc++;
+	return __real_malloc(n);
+}
+void *__wrap_calloc(size_t n, size_t m)
+{
+	n_alloc++;
+	return __real_calloc(n, m);
+}
+void *__wrap_realloc(void *p, size_t n)
+{
+	n_alloc++;
+	return __real_realloc(p, n);
+}
+void *__wrap_aligned_alloc(size_t a, size_t n)
+{
+	n_alloc++;
+	return __real_aligned_alloc(a, n);
+}
+
 static uint64_t n_items(void)
 {
 	const char *e = getenv("CL_RINGBUF_ITEMS");
@@ -27,7 +55,9 @@ static void single_thread_basics(void **state)
 {
 	(void)state;
 	cl_ringbuf *rb;
+	int before = n_alloc;
 	assert_int_equal(cl_ringbuf_create(sizeof(uint64_t), 5, &rb), 0);
+	assert_true(n_alloc > before); /* the counter sees the library's allocations */
 	assert_int_equal(cl_ringbuf_capacity(rb), 5);
 	assert_int_equal(cl_ringbuf_slot_size(rb), 8);
 	uint64_t v;
@@ -45,7 +75,8 @@ static void single_thread_basics(void **state)
 		assert_int_equal(v, i);
 	}
 	assert_int_equal(cl_ringbuf_count(rb), 0);
-	/* wrap around many times with a partly full ring */
+	/* wrap around many times with a partly full ring; no allocation after create */
+	int a0 = n_alloc;
 	uint64_t next_in = 100, next_out = 100;
 	for (int round = 0; round < 1000; round++) {
 		for (int k = 0; k < 3; k++, next_in++)
@@ -55,6 +86,7 @@ static void single_thread_basics(void **state)
 			assert_int_equal(v, next_out);
 		}
 	}
+	assert_int_equal(n_alloc, a0);
 	/* a claim that is not published is handed out again, and counts no drop */
 	void *a = cl_ringbuf_claim(rb), *b = cl_ringbuf_claim(rb);
 	assert_ptr_equal(a, b);

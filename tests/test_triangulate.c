@@ -16,6 +16,34 @@
 
 #define assert_near(a, b, tol) assert_true(fabs((double)(a) - (double)(b)) <= (tol))
 
+/* Allocation counter: the Makefile links this test with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,
+ * --wrap=aligned_alloc, so every allocation made by the library's code passes here. */
+static int n_alloc;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t n, size_t m);
+void *__real_realloc(void *p, size_t n);
+void *__real_aligned_alloc(size_t a, size_t n);
+void *__wrap_malloc(size_t n)
+{
+	n_alloc++;
+	return __real_malloc(n);
+}
+void *__wrap_calloc(size_t n, size_t m)
+{
+	n_alloc++;
+	return __real_calloc(n, m);
+}
+void *__wrap_realloc(void *p, size_t n)
+{
+	n_alloc++;
+	return __real_realloc(p, n);
+}
+void *__wrap_aligned_alloc(size_t a, size_t n)
+{
+	n_alloc++;
+	return __real_aligned_alloc(a, n);
+}
+
 /* The simulated cell's geometry (config/sim.conf): pallet in the robot base, laser in the flange. */
 static cl_tf T_P_L_at(double flange_x_P)
 {
@@ -109,7 +137,9 @@ static void round_trip_along_rows(void **state)
 	cl_triangulate_params par;
 	cl_triangulate_params_default(&par);
 	cl_profile3d *out = alloc3d(1600);
+	int a0 = n_alloc;
 	int n = cl_triangulate_profile(&cam, &par, &pl, &prof, out);
+	assert_int_equal(n_alloc, a0); /* the acquisition path allocates nothing */
 	assert_int_equal(n, n_found);
 	assert_int_equal(out->frame_id, 77);
 	assert_int_equal(out->t_ns, 123456789);
@@ -130,9 +160,13 @@ static void round_trip_along_rows(void **state)
 
 	/* the same through the precomputed undistortion */
 	cl_undistort_map *map;
+	int before = n_alloc;
 	assert_int_equal(cl_undistort_map_create(&cam, &map), 0);
+	assert_true(n_alloc > before); /* the counter sees the library's allocations */
 	par.map = map;
+	a0 = n_alloc;
 	assert_int_equal(cl_triangulate_profile(&cam, &par, &pl, &prof, out), n_found);
+	assert_int_equal(n_alloc, a0);
 	worst = 0;
 	for (int i = 0; i < n_found; i++) {
 		const cl_point3 *p = &out->pts[i];
