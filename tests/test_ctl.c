@@ -602,12 +602,15 @@ static void tails_the_journal(void **state)
 	cl_journal *j;
 	assert_int_equal(cl_journal_open(path, &j, NULL), 0);
 	cl_journal_append(j, "start", NULL);
-	for (int c = 1; c <= 4; c++) {
-		cl_journal_append(j, "cycle_begin", json_pack("{s:i}", "cycle", c));
-		cl_journal_append(j, "placed", json_pack("{s:i, s:i}", "cycle", c, "step", 0));
-		cl_journal_append(j, "cycle_end", json_pack("{s:i, s:s}", "cycle", c, "outcome", "done"));
+	for (int c = 1; c <= 5; c++) {
+		json_t *f = json_pack("{s:i, s:i, s:s}", "cycle", c, "step", 0, "outcome", "done"); /* not stolen */
+		cl_journal_append(j, "cycle_begin", f);
+		if (c < 5) { /* cycle 5 stays open */
+			cl_journal_append(j, "placed", f);
+			cl_journal_append(j, "cycle_end", f);
+		}
+		json_decref(f);
 	}
-	cl_journal_append(j, "cycle_begin", json_pack("{s:i}", "cycle", 5)); /* open cycle */
 	cl_journal_close(j);
 
 	uint32_t torn = 99;
