@@ -2,6 +2,7 @@
 
 #include "clampless/error.h"
 #include "clampless/log.h"
+#include "clampless/recipe.h"
 
 #include <errno.h>
 #include <jansson.h>
@@ -418,6 +419,18 @@ int cl_scene_load_model(cl_scene *s, const char *name, const char *path)
 		cl_errorf(r, "%s: %s", path, msg);
 	}
 	return r;
+}
+
+int cl_scene_load_recipe_models(cl_scene *s, const cl_recipe *r)
+{
+	if (!s || !r)
+		return cl_errorf(-CL_EINVAL, "cl_scene_load_recipe_models: NULL argument");
+	for (int i = 0; i < r->n_models; i++) {
+		int rc = cl_scene_load_model(s, r->models[i].name, r->models[i].file);
+		if (rc < 0)
+			return rc;
+	}
+	return r->n_models;
 }
 
 int cl_scene_model_index(const cl_scene *s, const char *name)

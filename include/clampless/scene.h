@@ -66,6 +66,9 @@ void cl_scene_destroy(cl_scene *s);
 int cl_scene_add_model(cl_scene *s, const char *name, const cl_mesh *mesh);
 /* Read an STL or PLY file (mesh.h) and add it; name NULL takes the file's base name without extension. */
 int cl_scene_load_model(cl_scene *s, const char *name, const char *path);
+/* Add every model of a recipe (recipe.h) under its recipe name, from its file. Returns the count added. */
+struct cl_recipe;
+int cl_scene_load_recipe_models(cl_scene *s, const struct cl_recipe *r);
 /* Index of the model called `name`, or -CL_ENOTFOUND (the message names it). */
 int cl_scene_model_index(const cl_scene *s, const char *name);
 

@@ -280,9 +280,8 @@ int sim_init(struct sim *s, const cl_config *cfg, const char *scene_file)
 	char path[1024];
 	if ((r = cl_config_resolve_path(cfg, recipe, path, sizeof path)) < 0 || (r = cl_recipe_load(path, &s->recipe)) < 0)
 		return r;
-	for (int i = 0; i < s->recipe->n_models; i++)
-		if ((r = cl_scene_load_model(s->scene, s->recipe->models[i].name, s->recipe->models[i].file)) < 0)
-			return r;
+	if ((r = cl_scene_load_recipe_models(s->scene, s->recipe)) < 0)
+		return r;
 	if ((r = model_extras(s)) < 0)
 		return r;
 	s->events = calloc(SIM_MAX_EVENTS, sizeof *s->events);
