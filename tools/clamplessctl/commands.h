@@ -7,5 +7,6 @@ int cmd_version(int argc, char **argv);
 int cmd_extract(int argc, char **argv);
 int cmd_stripe(int argc, char **argv);
 int cmd_calib(int argc, char **argv);
+int cmd_render(int argc, char **argv);
 
 #endif

@@ -17,6 +17,7 @@ static const struct command commands[] = {
 	{ "extract", cmd_extract, "find the laser line in a PGM/PNG image, write CSV" },
 	{ "stripe", cmd_stripe, "render a synthetic laser-stripe frame and its truth" },
 	{ "calib", cmd_calib, "calibrate: camera intrinsics, camera on the pallet, laser plane in the tool" },
+	{ "render", cmd_render, "render the simulated camera's frame of a scene for a laser pose" },
 };
 
 static void usage(FILE *f)
