@@ -73,7 +73,7 @@ typedef struct cl_triangulate_params {
 	double ws_min[3];     /* workspace box in P, mm; default: unbounded */
 	double ws_max[3];
 	uint8_t min_quality;  /* line points below this quality are dropped; default 0 */
-	/* Optional: the camera's precomputed undistortion (camera_model.h), ~4x faster than Newton per point and
+	/* Optional: the camera's precomputed undistortion (camera_model.h), 3x faster than Newton per point and
 	 * within 1e-4 px of it. It must have been built from the same intrinsics (checked: -CL_EINVAL). Not owned.
 	 * NULL (the default): Newton per point. */
 	const cl_undistort_map *map;

@@ -25,7 +25,7 @@ static int cmp_d(const void *a, const void *b)
 }
 
 /* The fastest of `reps` timed batches of `inner` calls, in seconds per call. */
-#define TIME_MEDIAN(result, reps, inner, ...)                                                                  \
+#define TIME_BEST(result, reps, inner, ...)                                                                  \
 	do {                                                                                                   \
 		double ts_[reps];                                                                              \
 		for (int r_ = 0; r_ < (reps); r_++) {                                                          \
@@ -78,11 +78,11 @@ int main(void)
 
 	double t_copy, t_tri, t_tri0, t_proj, t_und, t_ring;
 	cl_line_point *copy = calloc(1600, sizeof *copy);
-	TIME_MEDIAN(t_copy, 21, 2000, {
+	TIME_BEST(t_copy, 101, 200, {
 		memcpy(copy, pts, 1600 * sizeof *pts);
 		sink += copy[i_ % 1600].pos;
 	});
-	TIME_MEDIAN(t_tri, 21, 200, { sink += cl_triangulate_profile(&cam, &par, &pl, &prof, out); });
+	TIME_BEST(t_tri, 101, 20, { sink += cl_triangulate_profile(&cam, &par, &pl, &prof, out); });
 	/* through the precomputed undistortion map */
 	cl_undistort_map *map;
 	double t0 = now_s();
@@ -91,8 +91,8 @@ int main(void)
 	double t_map_build = now_s() - t0, t_tri_map, t_und_map;
 	cl_triangulate_params par_map = par;
 	par_map.map = map;
-	TIME_MEDIAN(t_tri_map, 21, 200, { sink += cl_triangulate_profile(&cam, &par_map, &pl, &prof, out); });
-	TIME_MEDIAN(t_und_map, 21, 200000, {
+	TIME_BEST(t_tri_map, 101, 20, { sink += cl_triangulate_profile(&cam, &par_map, &pl, &prof, out); });
+	TIME_BEST(t_und_map, 101, 20000, {
 		double xy[2];
 		cl_undistort_map_lookup(map, (double)(i_ % 1600), 10.5 + (i_ & 1023), xy);
 		sink += xy[0];
@@ -100,13 +100,13 @@ int main(void)
 	/* without distortion: the Newton steps' share */
 	cl_camera_model pin = cam;
 	memset(pin.dist, 0, sizeof pin.dist);
-	TIME_MEDIAN(t_tri0, 21, 200, { sink += cl_triangulate_profile(&pin, &par, &pl, &prof, out); });
-	TIME_MEDIAN(t_proj, 21, 200000, {
+	TIME_BEST(t_tri0, 101, 20, { sink += cl_triangulate_profile(&pin, &par, &pl, &prof, out); });
+	TIME_BEST(t_proj, 101, 20000, {
 		double p[3] = { 100 + (i_ & 127), 50 + (i_ & 63), 10 }, uv[2];
 		cl_camera_project(&cam, p, uv);
 		sink += uv[0];
 	});
-	TIME_MEDIAN(t_und, 21, 200000, {
+	TIME_BEST(t_und, 101, 20000, {
 		double xy[2];
 		cl_camera_undistort(&cam, (double)(i_ % 1600), 10.5 + (i_ & 1023), xy);
 		sink += xy[0];
@@ -117,13 +117,13 @@ int main(void)
 	for (int v = 0; v < 1200; v++)
 		rows[v] = (cl_line_point){ .pos = 700.0f + 0.05f * v, .quality = 200, .flags = CL_LINE_FOUND };
 	double t_rows;
-	TIME_MEDIAN(t_rows, 21, 200, { sink += cl_triangulate_profile(&cam, &par, &pl, &rprof, out); });
+	TIME_BEST(t_rows, 101, 20, { sink += cl_triangulate_profile(&cam, &par, &pl, &rprof, out); });
 	/* triangulate straight into a ring slot, consume it by copying it out */
 	cl_ringbuf *rb;
 	if (cl_ringbuf_create(cl_profile3d_size(1600), 64, &rb) < 0)
 		return 1;
 	cl_profile3d *back = calloc(1, cl_profile3d_size(1600));
-	TIME_MEDIAN(t_ring, 21, 200, {
+	TIME_BEST(t_ring, 101, 20, {
 		cl_profile3d *slot = cl_ringbuf_claim(rb);
 		slot->capacity = 1600;
 		cl_triangulate_profile(&cam, &par, &pl, &prof, slot);
