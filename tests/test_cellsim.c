@@ -594,7 +594,7 @@ static void camera_frames(void **state)
 	cl_tf T_W_T = cl_tf_mul(&T.geo.T_W_P, &T_P_T);
 	move(CL_CMD_MOVE_TO, &T_W_T, 1500);
 	coil(CL_COIL_LASER, 1);
-	sleep_ms(100);
+	int64_t t_on = cl_camera_now_ns();
 	cl_camera_model cm;
 	cl_camera_model_default_cell(&cm);
 	cl_tf T_P_L = cl_render_laser_pose(&T.geo.T_W_P, &T_W_T, &T.geo.T_T_L);
@@ -603,12 +603,19 @@ static void camera_frames(void **state)
 	lp.along_rows = 1;
 	cl_profile prof;
 	assert_int_equal(cl_profile_init(&prof, 1200), 0);
-	int good = 0;
+	int good = 0, stale = 0;
 	for (int k = 0; k < 10; k++) {
 		cl_frame f;
 		int r = next_frame(cam, &f, 2000);
 		if (r < 0)
 			fail_msg("frame %d: %s", k, cl_err_msg());
+		if (f.t_ns < t_on + 5000000 && stale < 40) {
+			/* exposed before the laser went on: queued while the robot moved */
+			cl_camera_release(cam, &f);
+			stale++;
+			k--;
+			continue;
+		}
 		assert_int_equal(f.width, 1600);
 		assert_int_equal(f.height, 1200);
 		int n = cl_laserline_extract(&lp, f.data, f.width, f.height, f.stride, &prof);
@@ -631,14 +638,18 @@ static void camera_frames(void **state)
 	assert_true(good >= 8);
 	/* laser off: frames without a line */
 	coil(CL_COIL_LASER, 0);
-	sleep_ms(100);
+	int64_t t_off = cl_camera_now_ns();
 	cl_frame f;
 	for (int k = 0; k < 3; k++) {
 		assert_int_equal(next_frame(cam, &f, 2000), 0);
 		int n = cl_laserline_extract(&lp, f.data, f.width, f.height, f.stride, &prof);
+		int64_t t = f.t_ns;
 		cl_camera_release(cam, &f);
-		if (k == 2)
-			assert_int_equal(n, 0);
+		if (t < t_off + 5000000) {
+			k--;
+			continue;
+		}
+		assert_int_equal(n, 0);
 	}
 	/* the camera stopped by the fault switch: no more frames; started again, the backend reopens it */
 	ctl("camera_stop now", reply, sizeof reply);

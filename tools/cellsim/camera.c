@@ -37,6 +37,7 @@ static int gvcp_port_free(const char *address)
 
 static struct {
 	ArvGvFakeCamera *gv;
+	ArvFakeCamera *fake;
 	cl_renderer *renderer;
 	int scene_version;
 	double packet_loss;
@@ -101,7 +102,12 @@ static void fill(ArvBuffer *buffer, void *data, guint32 exposure_us, guint32 gai
 	if (ms > s->render_ms_max)
 		s->render_ms_max = ms;
 	pthread_mutex_unlock(&s->lock);
-	if (ms > 1e3 / s->cfg.fps)
+	/* late: longer than the frame period the client asked for (AcquisitionFrameRate), or ours */
+	guint32 period_us = 0;
+	if (!cam.fake || !arv_fake_camera_read_register(cam.fake, ARV_FAKE_CAMERA_REGISTER_ACQUISITION_FRAME_PERIOD_US,
+							 &period_us) || !period_us)
+		period_us = (guint32)(1e6 / s->cfg.fps);
+	if (ms * 1e3 > period_us)
 		atomic_fetch_add(&s->frames_late, 1);
 }
 
@@ -134,6 +140,7 @@ int camera_start(struct sim *s)
 	arv_fake_camera_write_register(fc, ARV_FAKE_CAMERA_REGISTER_PIXEL_FORMAT, ARV_PIXEL_FORMAT_MONO_8);
 	arv_fake_camera_write_register(fc, ARV_FAKE_CAMERA_REGISTER_ACQUISITION_FRAME_PERIOD_US,
 				       (guint32)lround(1e6 / s->cfg.fps));
+	cam.fake = fc;
 	arv_fake_camera_set_fill_pattern(fc, fill, s);
 	cam.packet_loss = s->cfg.packet_loss;
 	g_object_set(cam.gv, "gvsp-lost-ratio", cam.packet_loss, NULL);
@@ -151,6 +158,7 @@ void camera_stop(struct sim *s)
 	if (cam.gv) {
 		g_object_unref(cam.gv); /* joins the fake camera's threads and closes its sockets */
 		cam.gv = NULL;
+		cam.fake = NULL;
 		cl_warn("cellsim: camera stopped");
 	}
 	atomic_store(&s->camera_running, 0);
