@@ -11,10 +11,13 @@
 #include "clampless/error.h"
 #include "clampless/log.h"
 #include "support/cellmap_server.h"
+#include "support/proc.h"
 
 #include <arpa/inet.h>
 #include <math.h>
 #include <netinet/in.h>
+#include <signal.h>
+#include <stdlib.h>
 #include <netinet/tcp.h>
 #include <stdio.h>
 #include <string.h>
@@ -535,7 +538,6 @@ static void test_no_server(void **state)
 	assert_int_equal(cl_cell_io_send(f.io, &ab, &seq), -CL_EIO);
 	cl_cell_io_close(f.io);
 	cl_config_destroy(f.cfg);
-	cl_log_set_level(CL_LOG_INFO);
 }
 
 static void test_config_errors(void **state)
@@ -562,6 +564,64 @@ static void test_config_errors(void **state)
 	assert_int_equal(cl_cell_io_poll(NULL, &st), -CL_EINVAL);
 }
 
+/* The same client against cellsim's server (tools/cellsim, the simulated cell that implements docs/modbus.md):
+ * the map checks pass, a move completes to its target, outputs and inputs round-trip. */
+static void test_against_cellsim(void **state)
+{
+	(void)state;
+	if (!test_have_program("cellsim")) {
+		printf("  skipped: %s/cellsim is not built\n", test_build_dir());
+		skip();
+	}
+	char dir[] = "/tmp/test_io_modbus_XXXXXX";
+	assert_non_null(mkdtemp(dir));
+	struct test_proc sim;
+	const char *args[] = { "--config", "config/sim.conf", "--modbus-port", "0", "--no-camera", "--seed", "3", NULL };
+	assert_int_equal(test_proc_start(&sim, dir, "cellsim", args), 0);
+	char line[512];
+	assert_int_equal(test_proc_wait_line(&sim, false, "cellsim: ready", 20000, line, sizeof line), 0);
+	char *m = strstr(line, "modbus=127.0.0.1:");
+	assert_non_null(m);
+	int port = atoi(m + strlen("modbus=127.0.0.1:"));
+	assert_true(port > 0);
+
+	struct fix f;
+	memset(&f, 0, sizeof f);
+	assert_int_equal(open_cfg(&f, port, NULL), 0);
+	struct cl_cell_status st;
+	int rc = -1;
+	for (int i = 0; i < 50 && rc < 0; i++) {
+		rc = cl_cell_io_poll(f.io, &st);
+		if (rc < 0)
+			sleep_ms(20);
+	}
+	assert_int_equal(rc, 0);
+	assert_true(st.robot_ready);
+	/* 20 mm straight up from where the robot stands, same orientation */
+	struct cl_cell_cmd mv = { .code = CL_CMD_MOVE_LINEAR, .speed_mm_s = 200.0, .a = st.T_W_T };
+	mv.a.t[2] += 20.0;
+	assert_int_equal(cl_cell_io_move_wait(f.io, &mv, 5000, &st), 0);
+	assert_true(cl_tf_dist_between(&st.T_W_T, &mv.a) < 0.01);
+	assert_true(cl_tf_angle_between(&st.T_W_T, &mv.a) < 1e-4);
+	assert_int_equal(cl_cell_io_set_output(f.io, CL_OUT_LASER, true), 0);
+	assert_int_equal(cl_cell_io_poll(f.io, &st), 0);
+	assert_true(st.outputs & (1u << CL_COIL_LASER));
+	assert_int_equal(cl_cell_io_set_output(f.io, CL_OUT_LASER, false), 0);
+	/* a fresh client continues the numbering after the robot's ack */
+	uint16_t last = st.ack_seq, seq;
+	cl_cell_io_close(f.io);
+	assert_int_equal(cl_cell_io_open("modbus", f.cfg, "modbus", &f.io), 0);
+	mv.a.t[2] -= 20.0;
+	assert_int_equal(cl_cell_io_send(f.io, &mv, &seq), 0);
+	assert_int_equal(seq, cl_cellmap_seq_next(last));
+	cl_cell_io_close(f.io);
+	cl_config_destroy(f.cfg);
+	test_proc_stop(&sim, SIGTERM, 5000);
+	unlink(sim.out_path);
+	unlink(sim.err_path);
+	rmdir(dir);
+}
+
 int main(void)
 {
 	cl_log_set_level(CL_LOG_ERR);
@@ -582,6 +642,7 @@ int main(void)
 		cmocka_unit_test_setup_teardown(test_cable_pulled_and_watchdog, setup, teardown),
 		cmocka_unit_test(test_no_server),
 		cmocka_unit_test(test_config_errors),
+		cmocka_unit_test(test_against_cellsim),
 	};
 	return cmocka_run_group_tests(tests, NULL, NULL);
 }
