@@ -75,10 +75,16 @@ int cl_camera_project_c(const cl_camera_model *m, const double p[3], double uv[2
 {
 	if (!(p[2] > 0))
 		return -CL_ERANGE;
-	double iz = 1 / p[2], xd, yd;
-	cl_camera_distort(m, p[0] * iz, p[1] * iz, &xd, &yd);
-	uv[0] = m->fx * xd + m->cx;
-	uv[1] = m->fy * yd + m->cy;
+	const double *k = m->dist;
+	double iz = 1 / p[2], x = p[0] * iz, y = p[1] * iz;
+	double r2 = x * x + y * y, g, dg;
+	radial(k, r2, &g, &dg);
+	/* d(r g) / dr = g + 2 r2 dg: where it is not positive the polynomial has folded over, and a point
+	 * far outside the field would land back inside the image */
+	if (!(g + 2 * r2 * dg > 0))
+		return -CL_ERANGE;
+	uv[0] = m->fx * (x * g + 2 * k[2] * x * y + k[3] * (r2 + 2 * x * x)) + m->cx;
+	uv[1] = m->fy * (y * g + k[2] * (r2 + 2 * y * y) + 2 * k[3] * x * y) + m->cy;
 	return 0;
 }
 
@@ -129,6 +135,11 @@ int cl_camera_undistort(const cl_camera_model *m, double u, double v, double xy[
 		if (newton_step(k, xd, yd, &x, &y, &step) < 0)
 			return -CL_ERANGE;
 		if (step < 1e-8) {
+			/* a root beyond the fold is another point's: refuse it (see cl_camera_project_c) */
+			double r2 = x * x + y * y, g, dg;
+			radial(k, r2, &g, &dg);
+			if (!(g + 2 * r2 * dg > 0))
+				return -CL_ERANGE;
 			xy[0] = x;
 			xy[1] = y;
 			return 0;

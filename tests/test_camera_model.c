@@ -44,6 +44,17 @@ static void default_cell_geometry(void **state)
 	/* behind the camera: refused */
 	double up[3] = { 175, 130, 2000 };
 	assert_int_equal(cl_camera_project(&m, up, uv), -CL_ERANGE);
+	/* the cell's lens never folds over (r g(r) grows everywhere): even 80 deg off axis projects */
+	double side[3] = { tan(80 * M_PI / 180), 0, 1 };
+	assert_int_equal(cl_camera_project_c(&m, side, uv), 0);
+	assert_true(uv[0] > 1e4);
+	/* a lens that does: beyond the fold the point is refused rather than landing back in the image */
+	cl_camera_model f = m;
+	f.dist[0] = -0.5;
+	f.dist[1] = 0;
+	double in[3] = { 0.05, 0.02, 1 }, out[3] = { 2.0, 0.5, 1 }; /* r^2 = 0.003 and 4.25; fold at r^2 = 1/1.5 */
+	assert_int_equal(cl_camera_project_c(&f, in, uv), 0);
+	assert_int_equal(cl_camera_project_c(&f, out, uv), -CL_ERANGE);
 }
 
 static void undistort_inverts_distort(void **state)

@@ -48,7 +48,9 @@ int cl_camera_model_check(const cl_camera_model *m, const char *what);
 void cl_camera_distort(const cl_camera_model *m, double x, double y, double *xd, double *yd);
 
 /* Point in C -> pixel (u, v) with distortion. -CL_ERANGE (no message: hot path) when the point is not in
- * front of the camera (Z <= 0); uv then undefined. A pixel outside the image is not an error. */
+ * front of the camera (Z <= 0), or lies beyond the radius where the radial polynomial stops growing (there a
+ * point far outside the field would fold back into the image); uv then undefined. A pixel outside the image is
+ * not an error. */
 int cl_camera_project_c(const cl_camera_model *m, const double p_C[3], double uv[2]);
 /* Point in P -> pixel, through T_P_C. Same returns. */
 int cl_camera_project(const cl_camera_model *m, const double p_P[3], double uv[2]);
