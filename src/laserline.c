@@ -180,8 +180,13 @@ static double est_cog(const double *y, int lo, int hi, double t, int base)
 #define LN_STEPS 8
 static float ln_table[256 * LN_STEPS + 1];
 
+/* 1 / (2 W - 2), the distance between the background's two ends, for every window half size W */
+static double inv_span[129];
+
 __attribute__((constructor)) static void fill_ln_table(void)
 {
+	for (int w = 2; w <= 128; w++)
+		inv_span[w] = 1.0 / (2 * w - 2);
 	ln_table[0] = logf(0.5f / LN_STEPS);
 	for (int i = 1; i <= 256 * LN_STEPS; i++)
 		ln_table[i] = logf((float)i / LN_STEPS);
@@ -227,10 +232,10 @@ static double est_gaussfit(const double *y, int lo, int hi, int r, int base)
 		    A[0][2] * (A[1][0] * t[2] - t[1] * A[2][0]);
 	double dc = A[0][0] * (A[1][1] * t[2] - t[1] * A[2][1]) - A[0][1] * (A[1][0] * t[2] - t[1] * A[2][0]) +
 		    t[0] * (A[1][0] * A[2][1] - A[1][1] * A[2][0]);
-	double b = db / det, c = dc / det;
-	if (!(c < 0))
+	/* centre -b / 2c = -db / 2dc; the parabola must open downwards: c = dc / det < 0 */
+	if (!(dc * det < 0))
 		return NAN;
-	return r - b / (2 * c);
+	return r - db / (2 * dc);
 }
 
 /* Measure the peak whose brightest pixel lies in rows [seed_lo, seed_hi] (clipped to the line). Returns 1 and
@@ -244,11 +249,9 @@ static int analyse(const cl_laserline_params *P, const line1d *L, int seed_lo, i
 		seed_hi = n - 1;
 	int r = seed_lo, vmax = px(L, seed_lo);
 	for (int i = seed_lo + 1; i <= seed_hi; i++) {
-		int v = px(L, i);
-		if (v > vmax) {
-			vmax = v;
-			r = i;
-		}
+		int v = px(L, i), gt = v > vmax; /* written for cmov: the first maximum, no branch */
+		r = gt ? i : r;
+		vmax = gt ? v : vmax;
 	}
 	/* a seed on a flank climbs to the top */
 	for (int k = 0; k < W; k++) {
@@ -276,9 +279,9 @@ static int analyse(const cl_laserline_params *P, const line1d *L, int seed_lo, i
 	int has_a = a0 >= 0, has_b = b0 + 2 <= n - 1;
 	double ma = 0, mb = 0;
 	if (has_a)
-		ma = (px(L, a0) + px(L, a0 + 1) + px(L, a0 + 2)) / 3.0;
+		ma = (px(L, a0) + px(L, a0 + 1) + px(L, a0 + 2)) * (1.0 / 3);
 	if (has_b)
-		mb = (px(L, b0) + px(L, b0 + 1) + px(L, b0 + 2)) / 3.0;
+		mb = (px(L, b0) + px(L, b0 + 1) + px(L, b0 + 2)) * (1.0 / 3);
 	if (!has_a && !has_b) {
 		/* a line shorter than the window: its lowest pixel */
 		int mn = 255;
@@ -299,8 +302,8 @@ static int analyse(const cl_laserline_params *P, const line1d *L, int seed_lo, i
 	double lowv = ma < mb ? ma : mb;
 	if (fabs(ma - mb) > 8.0 + 0.15 * (vmax - lowv))
 		ma = mb = lowv;
-	double xa = a0 + 1, xb = b0 + 1; /* where the end means sit */
-	double slope = (mb - ma) / (xb - xa);
+	double xa = a0 + 1; /* where the lower end mean sits; the upper one is 2 W - 2 further */
+	double slope = (mb - ma) * inv_span[W]; /* xb - xa = 2 W - 2 */
 #define BG(i) (ma + slope * ((i) - xa))
 	double bg = BG(r);
 	c->bg = (float)bg;
