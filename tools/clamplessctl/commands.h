@@ -8,5 +8,6 @@ int cmd_extract(int argc, char **argv);
 int cmd_stripe(int argc, char **argv);
 int cmd_calib(int argc, char **argv);
 int cmd_render(int argc, char **argv);
+int cmd_io(int argc, char **argv);
 
 #endif

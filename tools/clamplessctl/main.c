@@ -18,6 +18,7 @@ static const struct command commands[] = {
 	{ "stripe", cmd_stripe, "render a synthetic laser-stripe frame and its truth" },
 	{ "calib", cmd_calib, "calibrate: camera intrinsics, camera on the pallet, laser plane in the tool" },
 	{ "render", cmd_render, "render the simulated camera's frame of a scene for a laser pose" },
+	{ "io", cmd_io, "talk to the cell's Modbus server directly: status, pose stream, moves, outputs" },
 };
 
 static void usage(FILE *f)
