@@ -25,13 +25,25 @@ struct cl_bvh {
 	struct node *nodes;
 	uint32_t n_nodes;
 	float *cent;      /* build-time centroids */
+	float *box;       /* build-time triangle bounds, 6 floats each (lo, hi) */
 };
+
+/* plain comparisons: fminf/fmaxf are calls without -ffast-math, and inputs are checked finite */
+static inline float minf(float a, float b)
+{
+	return a < b ? a : b;
+}
+
+static inline float maxf(float a, float b)
+{
+	return a > b ? a : b;
+}
 
 static void tri_bounds(const float *t, float lo[3], float hi[3])
 {
 	for (int k = 0; k < 3; k++) {
-		lo[k] = fminf(t[k], fminf(t[3 + k], t[6 + k]));
-		hi[k] = fmaxf(t[k], fmaxf(t[3 + k], t[6 + k]));
+		lo[k] = minf(t[k], minf(t[3 + k], t[6 + k]));
+		hi[k] = maxf(t[k], maxf(t[3 + k], t[6 + k]));
 	}
 }
 
@@ -43,11 +55,11 @@ static float area(const float lo[3], const float hi[3])
 	return dx * dy + dy * dz + dz * dx;
 }
 
-static void grow(float lo[3], float hi[3], const float blo[3], const float bhi[3])
+static inline void grow(float lo[3], float hi[3], const float blo[3], const float bhi[3])
 {
 	for (int k = 0; k < 3; k++) {
-		lo[k] = fminf(lo[k], blo[k]);
-		hi[k] = fmaxf(hi[k], bhi[k]);
+		lo[k] = minf(lo[k], blo[k]);
+		hi[k] = maxf(hi[k], bhi[k]);
 	}
 }
 
@@ -68,10 +80,8 @@ static void build(cl_bvh *b, uint32_t ni, uint32_t first, uint32_t count, int de
 	float clo[3], chi[3];
 	empty_box(clo, chi);
 	for (uint32_t i = first; i < first + count; i++) {
-		float lo[3], hi[3];
 		uint32_t t = b->order[i];
-		tri_bounds(b->tris + 9 * (size_t)t, lo, hi);
-		grow(nd->lo, nd->hi, lo, hi);
+		grow(nd->lo, nd->hi, b->box + 6 * (size_t)t, b->box + 6 * (size_t)t + 3);
 		grow(clo, chi, b->cent + 3 * (size_t)t, b->cent + 3 * (size_t)t);
 	}
 	if (count <= LEAF_MAX || depth >= STACK_MAX / 2 - 2) {
@@ -94,10 +104,8 @@ static void build(cl_bvh *b, uint32_t ni, uint32_t first, uint32_t count, int de
 			uint32_t t = b->order[i];
 			int k = (int)((b->cent[3 * (size_t)t + ax] - clo[ax]) * scale);
 			k = k < 0 ? 0 : k >= BINS ? BINS - 1 : k;
-			float lo[3], hi[3];
-			tri_bounds(b->tris + 9 * (size_t)t, lo, hi);
 			bc[k]++;
-			grow(blo[k], bhi[k], lo, hi);
+			grow(blo[k], bhi[k], b->box + 6 * (size_t)t, b->box + 6 * (size_t)t + 3);
 		}
 		float left_area[BINS], llo[3], lhi[3];
 		uint32_t left_n[BINS], n = 0;
@@ -170,7 +178,8 @@ int cl_bvh_create(const float *tris, uint32_t n, cl_bvh **out)
 	b->order = malloc(sizeof(uint32_t) * (n ? n : 1));
 	b->nodes = malloc(sizeof(struct node) * nn);
 	b->cent = malloc(3 * sizeof(float) * (n ? n : 1));
-	if (!b->tris || !b->order || !b->nodes || !b->cent)
+	b->box = malloc(6 * sizeof(float) * (n ? n : 1));
+	if (!b->tris || !b->order || !b->nodes || !b->cent || !b->box)
 		goto err_free;
 	if (n)
 		memcpy(b->tris, tris, 9 * sizeof(float) * n);
@@ -179,11 +188,14 @@ int cl_bvh_create(const float *tris, uint32_t n, cl_bvh **out)
 		const float *t = tris + 9 * (size_t)i;
 		for (int k = 0; k < 3; k++)
 			b->cent[3 * (size_t)i + k] = (t[k] + t[3 + k] + t[6 + k]) / 3.0f;
+		tri_bounds(t, b->box + 6 * (size_t)i, b->box + 6 * (size_t)i + 3);
 	}
 	b->n_nodes = 1;
 	build(b, 0, 0, n, 0);
 	free(b->cent);
+	free(b->box);
 	b->cent = NULL;
+	b->box = NULL;
 	*out = b;
 	return 0;
 err_free:
@@ -200,6 +212,7 @@ void cl_bvh_destroy(cl_bvh *b)
 	free(b->order);
 	free(b->nodes);
 	free(b->cent);
+	free(b->box);
 	free(b);
 }
 

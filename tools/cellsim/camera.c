@@ -13,6 +13,7 @@
 #include <errno.h>
 #include <math.h>
 #include <netinet/in.h>
+#include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
 #include <time.h>
@@ -81,13 +82,25 @@ static void fill(ArvBuffer *buffer, void *data, guint32 exposure_us, guint32 gai
 		memset(img, 0, (size_t)w * (size_t)h * ARV_PIXEL_FORMAT_BIT_PER_PIXEL(fmt) / 8);
 		return;
 	}
-	pthread_mutex_lock(&s->lock);
 	int v = atomic_load(&s->scene_version);
 	if (v != cam.scene_version) {
-		if (cl_renderer_set_scene(cam.renderer, s->scene) < 0)
-			cl_err("cellsim: camera: %s", cl_err_msg());
-		cam.scene_version = v;
+		/* a snapshot of the parts under the lock; the BVH (~10 ms) is built outside it, so the Modbus thread
+		 * never waits for it. The models are immutable after start and shared. */
+		pthread_mutex_lock(&s->lock);
+		cl_scene view = *s->scene;
+		view.parts = malloc(sizeof *view.parts * (size_t)(view.n_parts ? view.n_parts : 1));
+		if (view.parts)
+			memcpy(view.parts, s->scene->parts, sizeof *view.parts * (size_t)view.n_parts);
+		view.cap_parts = view.n_parts;
+		v = atomic_load(&s->scene_version);
+		pthread_mutex_unlock(&s->lock);
+		if (!view.parts || cl_renderer_set_scene(cam.renderer, &view) < 0)
+			cl_err("cellsim: camera: cannot rebuild the scene: %s", cl_err_msg());
+		else
+			cam.scene_version = v;
+		free(view.parts);
 	}
+	pthread_mutex_lock(&s->lock);
 	cl_tf T_W_T = sim_pose_at(s, t_frame);
 	bool laser = s->coils[CL_COIL_LASER] || s->cfg.laser_always_on;
 	cl_tf T_P_L = cl_render_laser_pose(&s->geo.T_W_P, &T_W_T, &s->geo.T_T_L);
