@@ -4,26 +4,32 @@
  * position of 10.0 means the stripe's centre is on the centre of row 10, 9.5 on the border of rows 9 and 10.
  *
  * How a column is read (docs/laserline.md has the evidence behind each choice):
- *  1. Locate: one row-major pass over the frame keeps, per column, the brightest pixel and the brightest one
- *     in a block of rows not next to it (blocks of 16 rows or more). No per-pixel arithmetic beyond a max.
- *  2. Measure, in a window of +-max_half_width rows around the brightest pixel: the background is a straight
- *     line through the mean of 3 pixels at each end of the window (the lower end alone when the two differ by
- *     more than a gradient can explain, e.g. a reflection at one end); the stripe is the run of pixels around
- *     the peak more than threshold_frac * peak above it. A line needs a [1 2 1]/4-smoothed peak at least
- *     min_contrast counts above the background and a full width at half maximum in [min_width, max_width];
- *     otherwise the column has no line (pos = NAN, no FOUND flag).
- *  3. Estimator (params.estimator; default CL_LASERLINE_COG): centre of gravity of (intensity - background -
- *     threshold) over that run. Measured on noise-free pixel-integrated Gaussian stripes swept over a pixel
- *     (tools/bench/bench_laserline.c): |bias| < 0.01 px for sigma 1.0 .. 4.25 px (FWHM 2.4 .. 10 px), and it
- *     is the most noise-robust of the six estimators offered (see the bench's rms lines). Saturated peaks
- *     always use the centre of gravity (a clipped plateau stays symmetric); a stripe cut by the first or last
- *     row uses a weighted least-squares Gaussian fit (log-parabola) over its visible run, flagged BORDER.
- *  4. Several peaks (reflections on shiny parts): when the second brightest block holds a peak above the
- *     background by at least max(min_contrast, multi_ratio * first peak), the column is scanned for every
- *     peak (peaks closer than max_half_width rows count as one). The rule: the peak nearest to the line
- *     predicted from the neighbours (linear interpolation between the nearest found column on the left and the
- *     nearest unambiguous column on the right; one side when only one exists; the brightest peak when no
- *     column is unambiguous). Such columns carry CL_LINE_MULTI and half the quality.
+ *  1. Locate: one row-major pass over the frame keeps, per column, the maximum of every block of 16 rows
+ *     (32, 64.. for frames over 4080 rows), the brightest block and the brightest block not next to it.
+ *     Nothing but a max per pixel; the block maxima live on the stack, in strips of columns (64 KiB).
+ *  2. Measure, in a window of +-max_half_width rows around the column's brightest pixel: the background is a
+ *     straight line through the mean of 3 pixels at each end of the window (the lower end alone when the two
+ *     differ by more than 8 + 0.15 * contrast counts, e.g. a reflection at one end); the stripe is the run of
+ *     pixels around the peak more than threshold_frac * peak above it. A line needs a [1 2 1]/4-smoothed
+ *     peak at least min_contrast counts above the background and a full width at half maximum in
+ *     [min_width, max_width]; otherwise the column has no line (pos = NAN, flags 0).
+ *  3. Estimator (params.estimator; default CL_LASERLINE_GAUSSFIT): a weighted least-squares Gaussian
+ *     (parabola through ln intensity, weights intensity^2) over that run. Bias, measured on noise-free
+ *     pixel-integrated Gaussian stripes swept through every sub-pixel phase (tools/bench/bench_laserline.c):
+ *     at most 0.005 px at sigma 1 px, 0.006 px at sigma 1.5 and 2, 0.008 px at sigma 3, 0.011 px at
+ *     sigma 4.25 (FWHM 10 px). It also has the lowest noise of the six estimators at these widths (bench
+ *     lines laserline.*.rms_px). Saturated peaks use the centre of gravity of the run (a clipped plateau
+ *     stays symmetric), flagged SATURATED; a stripe cut by the first or last row uses the fit over its visible
+ *     part, flagged BORDER.
+ *  4. Several peaks (reflections on shiny parts): when the second brightest block (or a block next to the
+ *     brightest, outside the stripe's run) holds a pixel at least max(min_contrast, multi_ratio * peak)
+ *     above the background, every peak of the column is measured (peaks closer than max_half_width rows count
+ *     as one, the brighter). The rule: take the peak nearest to the line predicted from the neighbours, by
+ *     linear interpolation between the nearest found column on the left (unambiguous or already resolved)
+ *     and the nearest unambiguous column on the right in the same strip of columns; from one side when only
+ *     one exists; the brightest peak when none does. Such columns carry CL_LINE_MULTI and half the quality.
+ *  Quality: 255 * min(1, smoothed contrast / (4 min_contrast)) * symmetry of the half-maximum crossings about
+ *  the centre, times 0.75 when saturated, 0.5 at a border, 0.5 with several peaks.
  *
  * cl_laserline_extract() allocates nothing, takes no lock and does not log: it runs on the acquisition path. */
 #ifndef CLAMPLESS_LASERLINE_H
@@ -70,9 +76,9 @@ void cl_profile_finish(cl_profile *p);
 /* Number of entries with CL_LINE_FOUND. */
 uint32_t cl_profile_count(const cl_profile *p);
 
-/* Sub-pixel estimators, for comparison; CL_LASERLINE_COG is the default (see above). */
+/* Sub-pixel estimators, for comparison; CL_LASERLINE_GAUSSFIT is the default (see above). */
 enum cl_laserline_estimator {
-	CL_LASERLINE_COG = 0,     /* centre of gravity over the thresholded run */
+	CL_LASERLINE_COG = 0,     /* centre of gravity of (y - threshold) over the run */
 	CL_LASERLINE_GAUSS3,      /* 3-point Gaussian (log-parabola through the peak and its neighbours) */
 	CL_LASERLINE_PARABOLA3,   /* 3-point parabola */
 	CL_LASERLINE_GAUSSFIT,    /* weighted least-squares log-parabola over the thresholded run */
@@ -87,8 +93,9 @@ const char *cl_laserline_estimator_name(int estimator);
 
 typedef struct cl_laserline_params {
 	uint8_t along_rows;      /* 0: one crossing per column (default); 1: per row (a camera turned 90 deg) */
-	int estimator;           /* enum cl_laserline_estimator, default CL_LASERLINE_COG */
-	double min_contrast;     /* counts above the background for a line (smoothed peak), default 25 */
+	int estimator;           /* enum cl_laserline_estimator, default CL_LASERLINE_GAUSSFIT */
+	double min_contrast;     /* counts above the background for a line (smoothed peak), default 25: no false
+				  * line up to noise sigma ~6 counts; keep it >= 4x the sensor's noise sigma */
 	double threshold_frac;   /* run threshold, fraction of the peak above background, default 0.2 */
 	uint32_t max_half_width; /* window half size, rows; must hold the stripe and some background, default 16 */
 	double min_width;        /* FWHM limits, px: narrower is a noise spike, wider is not a laser; 1.2 .. 16 */

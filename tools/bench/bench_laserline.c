@@ -150,6 +150,12 @@ int main(void)
 	printf("bench: laserline.memread_ms %.3f ms\n", t_sum);
 	printf("bench: laserline.ratio_to_memread %.2f x\n", t_ex / t_sum);
 	printf("bench: laserline.found_per_frame %u columns\n", cl_profile_count(&prof));
+	/* the split: pass 1 alone (a contrast no column reaches, so no column is measured) */
+	cl_laserline_params only_pass1 = def;
+	only_pass1.min_contrast = 255;
+	double t_p1 = time_extract(&only_pass1, frames, W, H, runs, &prof);
+	printf("bench: laserline.pass1_ms %.3f ms\n", t_p1);
+	printf("bench: laserline.per_column_ns %.1f ns\n", (t_ex - t_p1) * 1e6 / W);
 
 	/* every estimator on the same frames */
 	for (int e = 0; e < CL_LASERLINE_N_ESTIMATORS; e++) {
