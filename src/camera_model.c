@@ -99,12 +99,15 @@ int cl_camera_project(const cl_camera_model *m, const double p_P[3], double uv[2
 }
 
 /* One Newton step on F(x, y) = distort(x, y) - (xd, yd), analytic Jacobian (symmetric). The step taken is
- * left in *step (|dx| + |dy|); -1 when the Jacobian is singular. */
-static inline int newton_step(const double *k, double xd, double yd, double *px, double *py, double *step)
+ * left in *step (|dx| + |dy|), the radial slope d(r g)/dr at the point it started from in *slope; -1 when the
+ * Jacobian is singular. */
+static inline int newton_step(const double *k, double xd, double yd, double *px, double *py, double *step,
+			      double *slope)
 {
 	double x = *px, y = *py;
 	double r2 = x * x + y * y, g, dg;
 	radial(k, r2, &g, &dg);
+	*slope = g + 2 * r2 * dg;
 	double fx = x * g + 2 * k[2] * x * y + k[3] * (r2 + 2 * x * x) - xd;
 	double fy = y * g + k[2] * (r2 + 2 * y * y) + 2 * k[3] * x * y - yd;
 	double j00 = g + 2 * x * x * dg + 2 * k[2] * y + 6 * k[3] * x;
@@ -130,15 +133,14 @@ int cl_camera_undistort(const cl_camera_model *m, double u, double v, double xy[
 	/* Newton, quadratic: once a step is below 1e-8 the error left is ~1e-16 (|F''| / |F'| is O(1) over the
 	 * image), so that step is the last. First guess: the first-order inverse of the radial term. */
 	double rd2 = xd * xd + yd * yd, g0 = 1 - k[0] * rd2;
-	double x = xd * g0, y = yd * g0, step;
+	double x = xd * g0, y = yd * g0, step, slope;
 	for (int it = 0; it < 20; it++) {
-		if (newton_step(k, xd, yd, &x, &y, &step) < 0)
+		if (newton_step(k, xd, yd, &x, &y, &step, &slope) < 0)
 			return -CL_ERANGE;
 		if (step < 1e-8) {
-			/* a root beyond the fold is another point's: refuse it (see cl_camera_project_c) */
-			double r2 = x * x + y * y, g, dg;
-			radial(k, r2, &g, &dg);
-			if (!(g + 2 * r2 * dg > 0))
+			/* a root beyond the fold is another point's: refuse it (see cl_camera_project_c); the slope
+			 * from before this last, tiny step is the root's */
+			if (!(slope > 0))
 				return -CL_ERANGE;
 			xy[0] = x;
 			xy[1] = y;
@@ -206,8 +208,8 @@ static inline void map_interp(const cl_undistort_map *mp, double u, double v, do
 	xy[0] = xd + cx;
 	xy[1] = yd + cy;
 	if (mp->polish) {
-		double st;
-		if (newton_step(mp->cam.dist, xd, yd, &xy[0], &xy[1], &st) < 0)
+		double st, slope;
+		if (newton_step(mp->cam.dist, xd, yd, &xy[0], &xy[1], &st, &slope) < 0 || !(slope > 0))
 			xy[0] = NAN;
 	}
 }

@@ -55,6 +55,15 @@ static void default_cell_geometry(void **state)
 	double in[3] = { 0.05, 0.02, 1 }, out[3] = { 2.0, 0.5, 1 }; /* r^2 = 0.003 and 4.25; fold at r^2 = 1/1.5 */
 	assert_int_equal(cl_camera_project_c(&f, in, uv), 0);
 	assert_int_equal(cl_camera_project_c(&f, out, uv), -CL_ERANGE);
+	/* and its pixel, which only that folded point would explain, does not undistort to it */
+	double xd, yd, xy[2];
+	cl_camera_distort(&f, out[0], out[1], &xd, &yd);
+	assert_int_equal(cl_camera_undistort(&f, f.fx * xd + f.cx, f.fy * yd + f.cy, xy), -CL_ERANGE);
+	/* while a pixel inside the fold does */
+	cl_camera_distort(&f, in[0], in[1], &xd, &yd);
+	assert_int_equal(cl_camera_undistort(&f, f.fx * xd + f.cx, f.fy * yd + f.cy, xy), 0);
+	assert_near(xy[0], in[0], 1e-12);
+	assert_near(xy[1], in[1], 1e-12);
 }
 
 static void undistort_inverts_distort(void **state)

@@ -2,6 +2,7 @@
  * points per second, projection and undistortion per point, a profile through the ring; each against the
  * cost of copying the same profile, measured in the same run (the machine is shared: read the ratios). */
 #include "clampless/camera_model.h"
+#include "clampless/posesync.h"
 #include "clampless/ringbuf.h"
 #include "clampless/triangulate.h"
 
@@ -134,6 +135,38 @@ int main(void)
 		sink += back->n;
 	});
 
+	/* the per-frame pose: a 1 kHz history of 4096 samples, a lookup between two of them */
+	cl_posesync *ps;
+	cl_posesync_params pp;
+	cl_posesync_params_default(&pp);
+	if (cl_posesync_create(&pp, &ps) < 0)
+		return 1;
+	double z[3] = { 0, 0, 1 };
+	for (int i = 0; i < 4096; i++) {
+		double tr[3] = { 0.1 * i, 0, 300 };
+		cl_tf T = cl_tf_from_axis_angle(z, 1e-3 * i, tr);
+		cl_posesync_push(ps, (int64_t)i * 1000000, &T);
+	}
+	double t_pose, t_clk;
+	TIME_BEST(t_pose, 101, 2000, {
+		cl_tf T;
+		cl_posesync_at(ps, 1000000000ll + (int64_t)(i_ % 1000) * 1777777, &T);
+		sink += T.t[0];
+	});
+	cl_clocksync *cs;
+	if (cl_clocksync_create(512, 0, &cs) < 0)
+		return 1;
+	int64_t cam_t = 0;
+	TIME_BEST(t_clk, 101, 200, {
+		cam_t += 10000000;
+		cl_clocksync_add(cs, cam_t, cam_t + 5000000 + (i_ * 7919) % 300000);
+		int64_t h;
+		cl_clocksync_to_host(cs, cam_t, &h);
+		sink += (double)h;
+	});
+	cl_clocksync_destroy(cs);
+	cl_posesync_destroy(ps);
+
 	printf("bench: geometry_copy_profile_1600 %.3f us\n", t_copy * 1e6);
 	printf("bench: geometry_triangulate_profile_1600 %.3f us\n", t_tri * 1e6);
 	printf("bench: geometry_triangulate_vs_copy %.1f x\n", t_tri / t_copy);
@@ -149,7 +182,9 @@ int main(void)
 	printf("bench: geometry_undistort_point %.1f ns\n", t_und * 1e9);
 	printf("bench: geometry_project_point %.1f ns\n", t_proj * 1e9);
 	printf("bench: geometry_triangulate_into_ring_and_out %.3f us\n", t_ring * 1e6);
-	printf("bench: geometry_frame_budget_share_100fps %.2f %%\n", t_tri / 0.01 * 100);
+	printf("bench: geometry_posesync_lookup %.1f ns\n", t_pose * 1e9);
+	printf("bench: geometry_clocksync_add_and_map_512 %.2f us\n", t_clk * 1e6);
+	printf("bench: geometry_frame_budget_share_100fps %.2f %%\n", (t_tri + t_pose + t_clk) / 0.01 * 100);
 	cl_undistort_map_destroy(map);
 	cl_ringbuf_destroy(rb);
 	free(back);
