@@ -97,12 +97,21 @@ int cl_triangulate_profile(const cl_camera_model *cam, const cl_triangulate_para
 		    mc->width != cam->width || mc->height != cam->height || memcmp(mc->dist, cam->dist, sizeof cam->dist))
 			return cl_errorf(-CL_EINVAL, "triangulate: the undistortion map was built for other intrinsics");
 	}
+	/* a plane from the pose stream: finite, and a unit normal for the angle test */
+	cl_plane pl = *laser_P;
+	double nn = sqrt(pl.n[0] * pl.n[0] + pl.n[1] * pl.n[1] + pl.n[2] * pl.n[2]);
+	if (!(nn > 1e-9) || !isfinite(nn) || !isfinite(pl.d))
+		return cl_errorf(-CL_EINVAL, "triangulate: laser plane (%g, %g, %g; %g) is not a plane", pl.n[0], pl.n[1],
+				 pl.n[2], pl.d);
+	for (int i = 0; i < 3; i++)
+		pl.n[i] /= nn;
+	pl.d /= nn;
 	out->frame_id = in->frame_id;
 	out->t_ns = in->t_ns;
 	out->n_in = in->n;
-	out->laser_P = *laser_P;
+	out->laser_P = pl;
 	double n_c[3], d_c;
-	plane_in_camera(cam, laser_P, n_c, &d_c);
+	plane_in_camera(cam, &pl, n_c, &d_c);
 	double sin_min = sin(params->min_angle_deg * (M_PI / 180)), sin2_min = sin_min * sin_min;
 	/* Below twice the limit the depth error grows as 1 / sin: the quality says so. */
 	double sin_full = sin(fmin(2 * params->min_angle_deg, 90.0) * (M_PI / 180));

@@ -314,6 +314,27 @@ static void rejections_are_counted(void **state)
 	assert_int_equal(n, 0);
 	assert_int_equal(out->dropped.grazing, 100);
 
+	/* a plane given with a scaled normal is the same plane; a NaN or zero normal is refused */
+	cl_tf T_P_L2 = T_P_L_at(-50);
+	cl_plane unit = cl_plane_from_tf(&T_P_L2), scaled = unit;
+	for (int i = 0; i < 3; i++)
+		scaled.n[i] *= 3;
+	scaled.d *= 3;
+	for (int v = 500; v < 600; v++) {
+		double X[3], uv[2];
+		point_on_row(&cam, &unit, 10, v, X);
+		cl_camera_project(&cam, X, uv);
+		big[v] = (cl_line_point){ .pos = (float)uv[0], .quality = 100, .flags = CL_LINE_FOUND };
+	}
+	assert_int_equal(cl_triangulate_profile(&cam, &par, &scaled, &prof, out), 100);
+	assert_near(out->pts[0].z, 10, 1e-3);
+	cl_plane bad = unit;
+	bad.n[1] = NAN;
+	assert_int_equal(cl_triangulate_profile(&cam, &par, &bad, &prof, out), -CL_EINVAL);
+	bad = (cl_plane){ .n = { 0, 0, 0 }, .d = 1 };
+	assert_int_equal(cl_triangulate_profile(&cam, &par, &bad, &prof, out), -CL_EINVAL);
+	assert_non_null(strstr(cl_err_msg(), "laser plane"));
+
 	/* output too small: an error with a message, no write past capacity */
 	out->capacity = 10;
 	assert_int_equal(cl_triangulate_profile(&cam, &par, &pl, &prof, out), -CL_ERANGE);

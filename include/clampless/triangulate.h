@@ -91,7 +91,8 @@ int cl_triangulate_pixel(const cl_camera_model *cam, const cl_plane *laser_P, do
 			 double *sin_angle);
 
 /* The whole profile, into *out (out->capacity >= in->n, else -CL_ERANGE with a message). Returns the number of
- * points kept (out->n), or a negative code for bad arguments. Fills frame_id, t_ns, n_in, dropped, laser_P. */
+ * points kept (out->n), or a negative code for bad arguments (-CL_EINVAL also for a laser plane with a NaN or a
+ * zero normal; a normal that is not unit is normalised). Fills frame_id, t_ns, n_in, dropped, laser_P. */
 int cl_triangulate_profile(const cl_camera_model *cam, const cl_triangulate_params *params,
 			   const cl_plane *laser_P, const cl_profile *in, cl_profile3d *out);
 
