@@ -11,8 +11,9 @@
  *
  * Undistortion inverts this by Newton's method on the 2x2 system (converged to 1e-12 in normalised
  * coordinates, ~1e-8 px, in a few steps for lenses like the cell's), not by OpenCV's fixed-point iteration,
- * whose fixed number of steps leaves a residual that grows with the distortion. All functions here are pure,
- * allocate nothing and take no lock: safe on the acquisition path. */
+ * whose fixed number of steps leaves a residual that grows with the distortion. Projection, undistortion, rays
+ * and map lookups are pure, allocate nothing and take no lock: safe on the acquisition path (only building an
+ * undistortion map allocates). */
 #ifndef CLAMPLESS_CAMERA_MODEL_H
 #define CLAMPLESS_CAMERA_MODEL_H
 
