@@ -237,6 +237,20 @@ static int await_ack(struct mb_io *m, struct cl_cell_status *st)
 	}
 }
 
+/* With the link up and a fresh status in st: settle a pending command that an exception reply left open. */
+static void settle_pending(struct mb_io *m, const struct cl_cell_status *st)
+{
+	if (!m->pending)
+		return;
+	if (st->ack_seq == m->pending_seq) {
+		m->pending = false;
+	} else if (now_ns() >= m->pending_deadline_ns) {
+		m->pending = false;
+		cl_warn("modbus %s:%s: seq %u was not acknowledged in %d ms; abandoned, not resent", m->host, m->port,
+			m->pending_seq, m->ack_timeout_ms);
+	}
+}
+
 static int write_block(struct mb_io *m)
 {
 	int rc = modbus_write_registers(m->ctx, CL_HR_CMD_FIRST, CL_HR_CMD_NREGS, m->pending_block);
@@ -297,8 +311,10 @@ static int connect_now(struct mb_io *m, struct cl_cell_status *st)
 			rc = write_block(m);
 			if (rc == 0)
 				rc = await_ack(m, st);
-			if (rc < 0 && rc != -CL_ETIMEOUT && m->fd < 0)
+			if (rc < 0 && m->fd < 0)
 				goto fail;
+			/* link still up: acknowledged, abandoned at its deadline, or an exception reply (the command
+			 * stays pending and the next poll or send settles it) */
 		} else {
 			m->pending = false;
 			cl_warn("modbus %s:%s: seq %u was not acknowledged in %d ms; abandoned, not resent", m->host,
@@ -361,9 +377,12 @@ static int mb_poll(cl_cell_io *io, struct cl_cell_status *st)
 		m->next_heartbeat_ns = now_ns() + (int64_t)m->heartbeat_ms * 1000000;
 	}
 	rc = read_status(m, st);
-	if (rc < 0)
+	if (rc < 0) {
 		io->stats.poll_errors++;
-	return rc;
+		return rc;
+	}
+	settle_pending(m, st);
+	return 0;
 }
 
 static bool finite_tf(const cl_tf *T)
@@ -429,12 +448,14 @@ static int mb_send(cl_cell_io *io, const struct cl_cell_cmd *cmd, uint16_t *seq_
 	rc = ensure_link(m, &st, &fresh);
 	if (rc < 0)
 		return rc;
-	if (m->pending)
-		/* only reachable when a reconnect resumed it and then lost the link again: ensure_link failed */
-		return cl_errorf(-CL_ESTATE, "modbus %s:%s: seq %u is still unresolved", m->host, m->port,
-				 m->pending_seq);
 	if (!fresh && (rc = read_status(m, &st)) < 0)
 		return rc;
+	settle_pending(m, &st);
+	if (m->pending)
+		/* an exception reply cut the last send short and its deadline has not passed: one at a time */
+		return cl_errorf(-CL_ESTATE, "modbus %s:%s: seq %u is not yet acknowledged (robot ack_seq %u); %lld ms left",
+				 m->host, m->port, m->pending_seq, st.ack_seq,
+				 (long long)((m->pending_deadline_ns - now_ns()) / 1000000));
 	io->stats.sends++;
 	uint16_t seq = next_seq(m, st.ack_seq);
 	*seq_out = seq;

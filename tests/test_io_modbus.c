@@ -394,6 +394,33 @@ static void test_exception_reply(void **state)
 	assert_true(s.exceptions >= 2);
 }
 
+/* The write is taken but the status read that should show the acknowledgement gets an exception: the send
+ * fails, one at a time holds, and the next good poll settles it (taken once, never resent). */
+static void test_exception_after_write(void **state)
+{
+	struct fix *f = *state;
+	struct cl_cell_cmd mv = { .code = CL_CMD_MOVE_TO, .speed_mm_s = 50.0, .a = f->home };
+	uint16_t seq, seq2;
+	cellmap_server_set_mode(f->srv, CMS_EXCEPTION_READS, 6);
+	assert_int_equal(cl_cell_io_send(f->io, &mv, &seq), -CL_EPROTO);
+	assert_non_null(strstr(cl_err_msg(), "busy"));
+	assert_int_equal(cellmap_server_times_taken(f->srv, seq), 1);
+	cellmap_server_set_mode(f->srv, CMS_NORMAL, 0);
+	struct cl_cell_status st;
+	assert_int_equal(cl_cell_io_poll(f->io, &st), 0);
+	assert_int_equal(st.ack_seq, seq);
+	for (int i = 0; i < 100 && cl_cell_io_cmd_outcome(&st, seq) == CL_OUTCOME_PENDING; i++) {
+		sleep_ms(2);
+		assert_int_equal(cl_cell_io_poll(f->io, &st), 0);
+	}
+	assert_int_equal(cl_cell_io_send(f->io, &mv, &seq2), 0);
+	assert_int_equal(seq2, cl_cellmap_seq_next(seq));
+	struct cellmap_server_info si;
+	cellmap_server_info(f->srv, &si);
+	assert_int_equal(si.cmd_writes, 2);
+	assert_int_equal(cellmap_server_times_taken(f->srv, seq), 1);
+}
+
 static void test_silent_server_times_out(void **state)
 {
 	struct fix *f = *state;
@@ -637,6 +664,7 @@ int main(void)
 		cmocka_unit_test_setup_teardown(test_drop_before_take_resent_same_seq, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_new_client_continues_numbering, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_exception_reply, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_exception_after_write, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_silent_server_times_out, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_garbage_and_wrong_map, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_cable_pulled_and_watchdog, setup, teardown),

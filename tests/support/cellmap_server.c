@@ -33,6 +33,7 @@ struct cellmap_server {
 	int move_ms;
 	bool part_present, estop, pallet;
 	bool drop_now;
+	bool reads_fail; /* CMS_EXCEPTION_READS, armed */
 	uint32_t garbage_state;
 
 	/* robot */
@@ -237,6 +238,14 @@ static void handle(cellmap_server *s, const uint8_t *q, int len)
 	case CMS_EXCEPTION:
 		modbus_reply_exception(s->ctx, q, (unsigned)(s->mode_arg ? s->mode_arg : MODBUS_EXCEPTION_SLAVE_OR_SERVER_FAILURE));
 		return;
+	case CMS_EXCEPTION_READS:
+		if (cmd)
+			s->reads_fail = true;
+		if (q[7] == 0x04 && s->reads_fail) {
+			modbus_reply_exception(s->ctx, q, (unsigned)(s->mode_arg ? s->mode_arg : MODBUS_EXCEPTION_SLAVE_OR_SERVER_BUSY));
+			return;
+		}
+		break;
 	case CMS_GARBAGE: {
 		uint8_t junk[256];
 		int n = s->mode_arg > 0 && s->mode_arg <= 256 ? s->mode_arg : 16;
@@ -405,6 +414,7 @@ void cellmap_server_set_mode(cellmap_server *s, enum cellmap_server_mode mode, i
 	pthread_mutex_lock(&s->lock);
 	s->mode = mode;
 	s->mode_arg = arg;
+	s->reads_fail = false;
 	tick(s);
 	pthread_mutex_unlock(&s->lock);
 }

@@ -25,6 +25,7 @@ enum cellmap_server_mode {
 	CMS_DROP_BEFORE_CMD, /* on the next command-block write: close the connection without taking it (once) */
 	CMS_DROP_AFTER_CMD, /* on the next command-block write: take the command, close before replying (once) */
 	CMS_BAD_POSE,       /* the flange pose registers hold NaN */
+	CMS_EXCEPTION_READS, /* after the next command-block write, status reads (FC04) answer exception `arg` */
 };
 
 /* Start on 127.0.0.1, a free port. The robot starts IDLE at `home` (identity pose if NULL). */
