@@ -147,7 +147,7 @@ build-bench/bench/bench_match_pcl: build-bench/pcl/bench_match_pcl.o build-bench
 	$(Q)$(CXX) -pthread -fopenmp $^ $(PKG_LIBS) $(shell pkg-config --libs $(PCL_PKGS) 2>/dev/null) -lstdc++ -lm -o $@
 bench-pcl: bench-scenes
 	@$(BENCH_MAKE) build-bench/bench/bench_match_pcl
-	@echo "== build-bench/bench/bench_match_pcl"; CL_BUILD=build-bench build-bench/bench/bench_match_pcl
+	@echo "== build-bench/bench/bench_match_pcl"; CL_BUILD=build-bench OMP_WAIT_POLICY=passive build-bench/bench/bench_match_pcl
 
 run: deps
 	@$(MAKE) --no-print-directory all

@@ -78,7 +78,7 @@ struct Model {
 	Cloud::Ptr coarse;                       // voxelised, FPFH target
 	Normals::Ptr coarse_normals;
 	Features::Ptr features;
-	pcl::search::KdTree<pcl::PointXYZ>::Ptr dense_tree;
+	pcl::search::KdTree<pcl::PointXYZ>::Ptr dense_tree, coarse_tree;
 	Eigen::Vector3d centroid;
 	Eigen::Matrix3d axes; // principal axes, columns, largest variance first
 	double extent = 0;    // largest principal half-extent
@@ -217,6 +217,8 @@ int load_model(const std::string &dir, const std::string &name, const Params &p,
 	m.dense_tree.reset(new pcl::search::KdTree<pcl::PointXYZ>);
 	m.dense_tree->setInputCloud(m.dense);
 	m.coarse = voxelise(m.dense, p.voxel);
+	m.coarse_tree.reset(new pcl::search::KdTree<pcl::PointXYZ>);
+	m.coarse_tree->setInputCloud(m.coarse);
 	// the coarse points' normals: the true outward normal of the nearest dense sample (mesh face normals)
 	m.coarse_normals.reset(new Normals);
 	std::vector<int> idx(1);
@@ -256,12 +258,14 @@ void score(const Cloud &src, const Eigen::Matrix4f &T, const Model &m, double in
 	rms = in ? std::sqrt(s / in) : 1e9;
 }
 
-Eigen::Matrix4f icp(const Cloud::Ptr &src, const Model &m, const Eigen::Matrix4f &guess, double max_dist, int iters)
+// ICP of src onto the model: against its voxelised points (coarse stages) or its dense samples (fine stage).
+Eigen::Matrix4f icp(const Cloud::Ptr &src, const Model &m, bool dense, const Eigen::Matrix4f &guess, double max_dist,
+		    int iters)
 {
 	pcl::IterativeClosestPoint<pcl::PointXYZ, pcl::PointXYZ> icp;
 	icp.setInputSource(src);
-	icp.setInputTarget(m.dense);
-	icp.setSearchMethodTarget(m.dense_tree, true);
+	icp.setInputTarget(dense ? m.dense : m.coarse);
+	icp.setSearchMethodTarget(dense ? m.dense_tree : m.coarse_tree, true);
 	icp.setMaxCorrespondenceDistance(max_dist);
 	icp.setMaximumIterations(iters);
 	icp.setTransformationEpsilon(1e-8);
@@ -382,8 +386,8 @@ void fit(const Cloud::Ptr &coarse, const ClusterFeatures &cf, const pcl::search:
 	for (size_t i = 0; i < coarse->size(); i += step)
 		sub->push_back((*coarse)[i]);
 	for (const auto &h : hyp) {
-		Eigen::Matrix4f T = icp(sub, m, h, 3 * p.voxel, p.icp_iterations);
-		T = icp(sub, m, T, p.voxel, p.icp_iterations);
+		Eigen::Matrix4f T = icp(sub, m, false, h, 3 * p.voxel, p.icp_iterations);
+		T = icp(sub, m, false, T, p.voxel, p.icp_iterations);
 		double frac, rms;
 		score(*sub, T, m, p.inlier_mm, frac, rms);
 		if (!on_pallet(T, m, 0.75 * p.voxel))
@@ -467,7 +471,7 @@ std::vector<Detection> run_pipeline(const Cloud::Ptr &scene, const std::vector<M
 			for (size_t i = 0; i < full[c]->size(); i += step)
 				fine->push_back((*full[c])[i]);
 			const Model &m = models[(size_t)best_m];
-			best_T = icp(fine, m, best_T, 0.5 * p.voxel, p.icp_iterations);
+			best_T = icp(fine, m, true, best_T, 1.0, p.icp_iterations);
 			score(*fine, best_T, m, p.inlier_mm, best_frac, best_rms);
 			best_frac = std::min(best_frac, coverage(best_T, m, ctree, p));
 		}
