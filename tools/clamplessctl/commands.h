@@ -10,5 +10,14 @@ int cmd_stripe(int argc, char **argv);
 int cmd_calib(int argc, char **argv);
 int cmd_render(int argc, char **argv);
 int cmd_io(int argc, char **argv);
+int cmd_status(int argc, char **argv);
+int cmd_frame(int argc, char **argv);
+int cmd_cloud(int argc, char **argv);
+int cmd_view(int argc, char **argv);
+int cmd_scan(int argc, char **argv);
+int cmd_cellio(int argc, char **argv);
+int cmd_mode(int argc, char **argv);
+int cmd_reset(int argc, char **argv);
+int cmd_log(int argc, char **argv);
 
 #endif

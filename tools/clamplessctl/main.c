@@ -20,6 +20,15 @@ static const struct command commands[] = {
 	{ "calib", cmd_calib, "calibrate: camera intrinsics, camera on the pallet, laser plane in the tool" },
 	{ "render", cmd_render, "render the simulated camera's frame of a scene for a laser pose" },
 	{ "io", cmd_io, "talk to the cell's Modbus server directly: status, pose stream, moves, outputs" },
+	{ "status", cmd_status, "the daemon: cycle state, device counters, last cycle (--json for scripts)" },
+	{ "frame", cmd_frame, "the daemon's last camera frame with the extracted line drawn on it, as PNG" },
+	{ "cloud", cmd_cloud, "the daemon's last scan's point cloud, as PLY" },
+	{ "view", cmd_view, "top view of a scan with the detected parts (from the daemon, or offline from files)" },
+	{ "scan", cmd_scan, "the daemon sweeps and matches once (manual mode)" },
+	{ "cellio", cmd_cellio, "the cell's inputs and outputs through the daemon; set one in manual mode" },
+	{ "mode", cmd_mode, "the daemon's mode: manual (cycle paused, operator drives) or auto" },
+	{ "reset", cmd_reset, "acknowledge the daemon's alarm" },
+	{ "log", cmd_log, "the journal's last cycles (from the daemon or the journal file)" },
 };
 
 static void usage(FILE *f)
