@@ -45,10 +45,9 @@ typedef struct cl_match_params {
 	int min_cluster_voxels;     /* smaller clusters are noise, neither matched nor counted; 15 */
 	int yaw_steps;              /* yaw hypotheses per resting face besides the PCA ones (RANSAC-style
 	                               sweep); 12 */
-	int seeds;                  /* random local seeds per cluster when a cluster is larger than one part; 6 */
 	int keep_hypotheses;        /* hypotheses refined by full ICP per model and seed; 3 */
 	int icp_iterations;         /* coarse ICP iterations per kept hypothesis; 10 (the fine stage adds 9) */
-	int refine_max_points;      /* full-resolution points used by the final ICP, at most; 6000 */
+	int refine_max_points;      /* full-resolution points used by the final ICP, at most; 4000 */
 	double inlier_mm;           /* a point within this of the model surface is an inlier; 0.5 */
 	double max_rms_mm;          /* reject a fit whose inlier RMS is larger; 0.2 */
 	double min_coverage;        /* reject a fit covering less of the model's visible footprint; 0.3 */
@@ -59,7 +58,7 @@ typedef struct cl_match_params {
 	double ambiguity_margin;    /* ambiguous when the second-best distinct pose scores >= (1 - margin) *
 	                               best; 0.03 */
 	int threads;                /* worker threads; default 2 */
-	uint64_t seed;              /* for the random seeds and subsamples; default 1 */
+	uint64_t seed;              /* for the pallet plane's RANSAC; default 1 */
 } cl_match_params;
 
 void cl_match_params_default(cl_match_params *p);

@@ -230,6 +230,7 @@ struct RegionStats {
 	Vec3 c;
 	Mat3 U; /* principal axes, largest first, det +1 */
 	double cx, cy, angle, aniso, top;
+	size_t ncells; /* top-view cells */
 };
 
 RegionStats region_stats(const Scene &s, const std::vector<int32_t> &vox)
@@ -244,25 +245,49 @@ RegionStats region_stats(const Scene &s, const std::vector<int32_t> &vox)
 	}
 	c /= (double)std::max<size_t>(1, vox.size());
 	Mat3 C = Mat3::Zero();
-	double sxx = 0, syy = 0, sxy = 0;
 	for (int32_t v : vox) {
 		Vec3 d = Vec3(s.vc[3 * v], s.vc[3 * v + 1], s.vc[3 * v + 2]) - c;
 		C += d * d.transpose();
-		sxx += d[0] * d[0];
-		syy += d[1] * d[1];
-		sxy += d[0] * d[1];
 	}
 	Eigen::SelfAdjointEigenSolver<Mat3> es(C);
 	r.U.col(0) = es.eigenvectors().col(2);
 	r.U.col(1) = es.eigenvectors().col(1);
 	r.U.col(2) = r.U.col(0).cross(r.U.col(1));
 	r.c = c;
-	r.cx = c[0];
-	r.cy = c[1];
+	r.top = top;
+	/* the top view: one point per xy cell (the highest voxel), like the model's footprint statistics; walls
+	 * seen from the side would otherwise weigh the visible edges twice */
+	std::vector<std::pair<uint64_t, int32_t>> cells;
+	cells.reserve(vox.size());
+	for (int32_t v : vox)
+		cells.push_back({ ((uint64_t)(uint32_t)s.vix[3 * (size_t)v] << 32) | (uint32_t)s.vix[3 * (size_t)v + 1], v });
+	std::sort(cells.begin(), cells.end());
+	std::vector<Eigen::Vector2d> tops;
+	for (size_t i = 0; i < cells.size();) {
+		size_t j = i;
+		int32_t bv = cells[i].second;
+		for (; j < cells.size() && cells[j].first == cells[i].first; j++)
+			if (s.vc[3 * (size_t)cells[j].second + 2] > s.vc[3 * (size_t)bv + 2])
+				bv = cells[j].second;
+		tops.push_back(Eigen::Vector2d(s.vc[3 * (size_t)bv], s.vc[3 * (size_t)bv + 1]));
+		i = j;
+	}
+	r.ncells = tops.size();
+	Eigen::Vector2d m2 = Eigen::Vector2d::Zero();
+	for (const auto &t : tops)
+		m2 += t;
+	m2 /= (double)std::max<size_t>(1, tops.size());
+	double sxx = 0, syy = 0, sxy = 0;
+	for (const auto &t : tops) {
+		sxx += (t[0] - m2[0]) * (t[0] - m2[0]);
+		syy += (t[1] - m2[1]) * (t[1] - m2[1]);
+		sxy += (t[0] - m2[0]) * (t[1] - m2[1]);
+	}
+	r.cx = m2[0];
+	r.cy = m2[1];
 	r.angle = 0.5 * std::atan2(2 * sxy, sxx - syy);
 	double tr = sxx + syy, det = sxx * syy - sxy * sxy, disc = std::sqrt(std::max(0.0, tr * tr / 4 - det));
 	r.aniso = std::sqrt((tr / 2 + disc) / std::max(1e-9, tr / 2 - disc));
-	r.top = top;
 	return r;
 }
 
@@ -284,8 +309,66 @@ std::vector<float> centroids(const Scene &s, const std::vector<int32_t> &vox, si
 	return out;
 }
 
+/* Translation votes for a fragment (a region smaller than the face's footprint): each point votes for the
+ * offsets that put it on a map cell of its height; the peak, refined by the 3x3 mean around it. The points
+ * are already rotated into the face's frame by -yaw. */
+static bool vote_offset(const RestFace &f, const std::vector<Vec3> &pr, double *tx, double *ty)
+{
+	double px0 = 1e300, py0 = 1e300, px1 = -1e300, py1 = -1e300;
+	for (const Vec3 &p : pr) {
+		px0 = std::min(px0, p[0]);
+		py0 = std::min(py0, p[1]);
+		px1 = std::max(px1, p[0]);
+		py1 = std::max(py1, p[1]);
+	}
+	const double c = f.mcell;
+	double ax0 = px0 - (f.mx0 + f.mw * c) - c, ay0 = py0 - (f.my0 + f.mh * c) - c;
+	int aw = (int)((px1 - f.mx0 - ax0) / c) + 3, ah = (int)((py1 - f.my0 - ay0) / c) + 3;
+	if (aw <= 0 || ah <= 0 || (double)aw * ah > 4e6)
+		return false;
+	std::vector<uint16_t> acc((size_t)aw * ah, 0);
+	for (const Vec3 &p : pr)
+		for (int j = 0; j < f.mh; j++)
+			for (int i = 0; i < f.mw; i++) {
+				float h = f.map[(size_t)j * f.mw + i];
+				if (!(std::fabs(h - p[2]) < 1.5f))
+					continue;
+				double ox = p[0] - (f.mx0 + (i + 0.5) * c), oy = p[1] - (f.my0 + (j + 0.5) * c);
+				int ai = (int)((ox - ax0) / c), aj = (int)((oy - ay0) / c);
+				if (ai >= 0 && aj >= 0 && ai < aw && aj < ah)
+					acc[(size_t)aj * aw + ai]++;
+			}
+	int best = -1, bi = 0, bj = 0;
+	for (int j = 1; j + 1 < ah; j++)
+		for (int i = 1; i + 1 < aw; i++) {
+			int sum = 0;
+			for (int dj = -1; dj <= 1; dj++)
+				for (int di = -1; di <= 1; di++)
+					sum += acc[(size_t)(j + dj) * aw + i + di];
+			if (sum > best) {
+				best = sum;
+				bi = i;
+				bj = j;
+			}
+		}
+	if (best <= 0)
+		return false;
+	double sx = 0, sy = 0, sw = 0;
+	for (int dj = -1; dj <= 1; dj++)
+		for (int di = -1; di <= 1; di++) {
+			double w = acc[(size_t)(bj + dj) * aw + bi + di];
+			sx += w * (ax0 + (bi + di + 0.5) * c);
+			sy += w * (ay0 + (bj + dj + 0.5) * c);
+			sw += w;
+		}
+	*tx = sx / sw;
+	*ty = sy / sw;
+	return true;
+}
+
 /* Hypotheses for one model on one region, each after a short ICP on a subsample, best first, distinct. */
-void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int32_t> &region, std::vector<Cand> &out)
+void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int32_t> &region, std::vector<Cand> &out,
+		bool vote_all)
 {
 	const Model &m = mt.models[mi];
 	const cl_match_params &p = mt.p;
@@ -293,18 +376,28 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 	std::vector<float> sub = centroids(s, region, 150);
 	size_t ns = sub.size() / 3;
 	const double vox = s.voxel, tau = std::max(1.0, 0.5 * vox);
+	size_t rcells = rs.ncells; /* to tell a whole part from a fragment */
 	std::vector<Cand> c;
 	auto add = [&](const Pose &T, bool planar) {
 		Pose X = T;
-		icp(m, sub.data(), ns, 1, X, 4, 3 * vox, 1.5 * vox, planar);
+		icp(m, sub.data(), ns, 1, X, 4, 4 * vox, 1.5 * vox, planar);
 		c.push_back({ mi, X, soft_score(m, sub.data(), ns, 1, X, tau) });
 		if (getenv("CL_MATCH_TRACE"))
 			cl_debug("hyp model %d: t0 %.1f %.1f %.1f -> %.1f %.1f %.1f score %.1f/%zu", mi, T.t[0], T.t[1], T.t[2], X.t[0],
 				 X.t[1], X.t[2], c.back().score, ns);
 	};
 	for (const RestFace &f : m.faces) {
-		if (std::fabs(f.height - rs.top) > std::max(2.5, 0.08 * f.height))
+		bool fragment = vote_all || (double)rcells < 0.8 * f.mcells;
+		if (vote_all) {
+			/* several parts: the face's top height must be well populated somewhere in the region */
+			int at = 0;
+			for (int32_t v : region)
+				at += std::fabs(s.vc[3 * (size_t)v + 2] - f.height) < 1.0;
+			if (at < 0.1 * f.mcells)
+				continue;
+		} else if (std::fabs(f.height - rs.top) > std::max(2.5, 0.08 * f.height)) {
 			continue;
+		}
 		std::vector<double> yaws;
 		double y0 = rs.angle - f.top_angle;
 		if (f.aniso > 1.15 && rs.aniso > 1.1) {
@@ -312,13 +405,29 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 			yaws.push_back(y0 + M_PI);
 		}
 		int steps = std::max(p.yaw_steps, f.aniso > 1.15 ? 0 : 8);
+		if (fragment)
+			steps = std::max(steps, 24); /* a fragment's principal axis says little */
 		for (int k = 0; k < steps; k++)
 			yaws.push_back(y0 + (k + 0.5) * 2 * M_PI / steps);
+		std::vector<Vec3> pr;
 		for (double yaw : yaws) {
 			Pose T;
 			T.R = rot_z(yaw);
-			Vec3 tc = T.R * Vec3(f.top_cx, f.top_cy, 0);
-			T.t = Vec3(rs.cx - tc[0], rs.cy - tc[1], 0);
+			if (fragment) {
+				Mat3 Ri = T.R.transpose();
+				pr.clear();
+				size_t want = vote_all ? 240 : 120;
+				for (size_t i = 0; i < region.size(); i += std::max<size_t>(1, region.size() / want))
+					pr.push_back(Ri * Vec3(s.vc[3 * (size_t)region[i]], s.vc[3 * (size_t)region[i] + 1],
+							       s.vc[3 * (size_t)region[i] + 2]));
+				double tx, ty;
+				if (!vote_offset(f, pr, &tx, &ty))
+					continue;
+				T.t = T.R * Vec3(tx, ty, 0);
+			} else {
+				Vec3 tc = T.R * Vec3(f.top_cx, f.top_cy, 0);
+				T.t = Vec3(rs.cx - tc[0], rs.cy - tc[1], 0);
+			}
 			add(T * f.T_S_M, true);
 		}
 	}
@@ -474,7 +583,6 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 	const cl_match_params &p = mt.p;
 	const std::vector<int32_t> &all = s.clusters[ci];
 	std::vector<char> active(all.size(), 1);
-	std::mt19937_64 rng(p.seed * 0x9e3779b97f4a7c15ULL + (uint64_t)ci * 0x632be59bd9b4e019ULL + 1);
 	const double vox = s.voxel;
 	for (int round = 0; round < 16; round++) {
 		std::vector<int32_t> A;
@@ -483,73 +591,61 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 				A.push_back(all[i]);
 		if ((int)A.size() < p.min_cluster_voxels)
 			break;
-		/* hypotheses from the whole set, and from local regions around random seeds when the set is larger
-		 * than one part (touching parts) */
+		/* hypotheses from the whole set; when none is acceptable and the set may hold several parts, from local
+		 * regions around random seeds as well (touching parts) */
 		std::vector<Cand> cands;
-		for (int mi = 0; mi < (int)mt.models.size(); mi++) {
-			const Model &m = mt.models[mi];
-			hypotheses(mt, mi, s, A, cands);
-			double expect = 0.5 * m.area / (vox * vox);
-			if ((double)A.size() > 1.5 * expect) {
-				std::uniform_int_distribution<size_t> pick(0, A.size() - 1);
-				double r = m.radius_xy + vox, r2 = r * r;
-				for (int k = 0; k < p.seeds; k++) {
-					const float *sp = &s.vc[3 * (size_t)A[pick(rng)]];
-					double cx = sp[0], cy = sp[1];
-					std::vector<int32_t> reg;
-					for (int iter = 0; iter < 3; iter++) { /* mean shift toward the part's middle */
-						reg.clear();
-						double sx = 0, sy = 0;
-						for (int32_t v : A) {
-							double dx = s.vc[3 * v] - cx, dy = s.vc[3 * v + 1] - cy;
-							if (dx * dx + dy * dy <= r2) {
-								reg.push_back(v);
-								sx += s.vc[3 * v];
-								sy += s.vc[3 * v + 1];
-							}
-						}
-						if (reg.empty())
-							break;
-						cx = sx / reg.size();
-						cy = sy / reg.size();
-					}
-					if ((int)reg.size() >= p.min_cluster_voxels)
-						hypotheses(mt, mi, s, reg, cands);
-				}
-			}
-		}
-		/* coarse ICP of the best few hypotheses (over all models) on the whole set, scored there */
-		std::stable_sort(cands.begin(), cands.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
-		if (cands.size() > (size_t)p.keep_hypotheses + 2)
-			cands.resize((size_t)p.keep_hypotheses + 2);
-		std::vector<float> cs = centroids(s, A, 1000);
-		size_t ncs = cs.size() / 3;
-		const double tau = std::max(1.0, 0.5 * vox);
-		for (Cand &c : cands) {
-			icp(mt.models[c.model], cs.data(), ncs, 1, c.T, p.icp_iterations, 2 * vox, tau, false);
-			c.score = soft_score(mt.models[c.model], cs.data(), ncs, 1, c.T, tau);
-		}
-		std::stable_sort(cands.begin(), cands.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
-		if (cl_log_get_level() >= CL_LOG_DEBUG)
-			for (size_t k = 0; k < cands.size() && k < 6; k++)
-				cl_debug("match: cluster %d round %d cand %zu: model %d score %.1f of %zu t %.2f %.2f %.2f", ci,
-					 round, k, cands[k].model, cands[k].score, ncs, cands[k].T.t[0], cands[k].T.t[1],
-					 cands[k].T.t[2]);
-		/* the best acceptable of the first few */
 		int chosen = -1;
 		Fine best;
-		for (int k = 0; k < (int)cands.size() && k < 3; k++) {
-			Fine f;
-			refine(mt, cands[k].model, s, cands[k].T, f);
-			cl_debug("match: cluster %d cand %d fine: rms %.3f inliers %d frac %.2f cov %.2f see %.2f cont %.2f z %.2f",
-				 ci, k, f.rms, f.inliers, f.frac, f.vc.coverage(), f.vc.see_frac(), f.vc.cont_frac(), f.vc.min_z);
-			if (f.rms <= p.max_rms_mm && f.vc.coverage() >= p.min_coverage && f.vc.see_frac() <= p.max_see_through &&
-			    f.vc.cont_frac() <= p.max_continuation && std::fabs(f.vc.min_z) <= p.max_lift_mm &&
-			    f.inliers >= 50) {
-				chosen = k;
-				best = std::move(f);
-				break;
+		for (int pass = 0; pass < 2 && chosen < 0; pass++) {
+			size_t before = cands.size();
+			for (int mi = 0; mi < (int)mt.models.size(); mi++) {
+				const Model &m = mt.models[mi];
+				/* pass 1 votes for the translation over the whole set (a Hough search over the model's
+				 * footprint): it finds a part among others that centroids and principal axes cannot */
+				if (pass == 1 && (double)A.size() < 1.3 * 0.6 * m.area / (vox * vox))
+					continue;
+				hypotheses(mt, mi, s, A, cands, pass == 1);
 			}
+			if (cands.size() == before)
+				continue;
+			/* coarse ICP on the whole set in two rounds: a few iterations for every new hypothesis, then the
+			 * full count for the best few (over all models), scored there */
+			std::vector<Cand> nc(cands.begin() + before, cands.end());
+			cands.resize(before);
+			std::vector<float> cs = centroids(s, A, 1000);
+			size_t ncs = cs.size() / 3;
+			const double tau = std::max(1.0, 0.5 * vox);
+			for (Cand &c : nc) {
+				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, 4, 2 * vox, 1.5 * tau, false);
+				c.score = soft_score(mt.models[c.model], cs.data(), ncs, 2, c.T, tau);
+			}
+			std::stable_sort(nc.begin(), nc.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
+			if (nc.size() > (size_t)p.keep_hypotheses + 1)
+				nc.resize((size_t)p.keep_hypotheses + 1);
+			for (Cand &c : nc) {
+				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, p.icp_iterations, 1.5 * tau, tau, false);
+				c.score = soft_score(mt.models[c.model], cs.data(), ncs, 1, c.T, tau);
+			}
+			std::stable_sort(nc.begin(), nc.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
+			if (cl_log_get_level() >= CL_LOG_DEBUG)
+				for (size_t k = 0; k < nc.size(); k++)
+					cl_debug("match: cluster %d round %d pass %d cand %zu: model %d score %.1f of %zu t %.2f %.2f %.2f",
+						 ci, round, pass, k, nc[k].model, nc[k].score, ncs, nc[k].T.t[0], nc[k].T.t[1], nc[k].T.t[2]);
+			/* the best acceptable of the first few */
+			for (int k = 0; k < (int)nc.size() && k < 3; k++) {
+				Fine f;
+				refine(mt, nc[k].model, s, nc[k].T, f);
+				cl_debug("match: cluster %d cand %d fine: rms %.3f inliers %d frac %.2f cov %.2f see %.2f cont %.2f z %.2f",
+					 ci, k, f.rms, f.inliers, f.frac, f.vc.coverage(), f.vc.see_frac(), f.vc.cont_frac(), f.vc.min_z);
+				if (f.rms <= p.max_rms_mm && f.vc.coverage() >= p.min_coverage &&
+				    f.vc.see_frac() <= p.max_see_through && f.vc.cont_frac() <= p.max_continuation &&
+				    std::fabs(f.vc.min_z) <= p.max_lift_mm && f.inliers >= 50) {
+					chosen = (int)cands.size() + k;
+					best = std::move(f);
+					break;
+				}
+			}
+			cands.insert(cands.end(), nc.begin(), nc.end());
 		}
 		if (chosen < 0) {
 			auto comps = components(s, A, p.min_cluster_voxels);

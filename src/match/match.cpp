@@ -30,10 +30,9 @@ void cl_match_params_default(cl_match_params *p)
 	p->cluster_radius_mm = 0;
 	p->min_cluster_voxels = 15;
 	p->yaw_steps = 12;
-	p->seeds = 6;
 	p->keep_hypotheses = 3;
 	p->icp_iterations = 10;
-	p->refine_max_points = 6000;
+	p->refine_max_points = 4000;
 	p->inlier_mm = 0.5;
 	p->max_rms_mm = 0.2;
 	p->min_coverage = 0.3;
@@ -57,7 +56,6 @@ static int check_params(const cl_match_params *p)
 	RANGE(cluster_radius_mm, 0, 100);
 	RANGE(min_cluster_voxels, 1, 1000000);
 	RANGE(yaw_steps, 0, 360);
-	RANGE(seeds, 0, 1000);
 	RANGE(keep_hypotheses, 1, 100);
 	RANGE(icp_iterations, 0, 1000);
 	RANGE(refine_max_points, 100, 100000000);
@@ -195,6 +193,7 @@ static int add_model(cl_match *m, const char *name, const cl_match_symmetry *sym
 		rc = mesh ? model_from_mesh(md, mesh) : model_from_cloud(md, cloud);
 		if (rc < 0)
 			return rc;
+		model_face_maps(md, m->mt.p.voxel_mm);
 		m->mt.models.push_back(std::move(md));
 	} catch (const std::bad_alloc &) {
 		return cl_errorf(-ENOMEM, "match: model %s: out of memory", name);
@@ -334,13 +333,42 @@ static int run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
 			else
 				drop[j] = 1;
 		}
+	/* solids cannot interpenetrate: of two detections that do (more than 5 % of one's surface more than 1 mm
+	 * inside the other), the one with fewer inliers goes */
+	const Pose T_Q_P = s.T_P_Q.inverse();
+	auto inside_frac = [&](const cl_detection &a, const cl_detection &b) {
+		const Model &ma = mt.models[a.model], &mb = mt.models[b.model];
+		Pose T = pose_from_tf(b.T_P_M).inverse() * pose_from_tf(a.T_P_M); /* a's model frame into b's */
+		size_t n = ma.hm.size() / 3, step = std::max<size_t>(1, n / 2000), tot = 0, in = 0;
+		for (size_t i = 0; i < n; i += step, tot++) {
+			Vec3 q = T * Vec3(ma.hm[3 * i], ma.hm[3 * i + 1], ma.hm[3 * i + 2]);
+			Corr c;
+			if (corr(mb, (float)q[0], (float)q[1], (float)q[2], &c) && c.dpl < -1.0f)
+				in++;
+		}
+		return tot ? (double)in / tot : 0.0;
+	};
+	for (size_t i = 0; i < dets.size(); i++)
+		for (size_t j = i + 1; j < dets.size(); j++) {
+			if (drop[i] || drop[j])
+				continue;
+			const Vec3 ti(dets[i].T_P_M.t[0], dets[i].T_P_M.t[1], dets[i].T_P_M.t[2]),
+				tj(dets[j].T_P_M.t[0], dets[j].T_P_M.t[1], dets[j].T_P_M.t[2]);
+			if ((ti - tj).norm() > 2 * (mt.models[dets[i].model].radius + mt.models[dets[j].model].radius))
+				continue;
+			if (std::max(inside_frac(dets[i], dets[j]), inside_frac(dets[j], dets[i])) <= 0.05)
+				continue;
+			if (dets[j].n_inliers > dets[i].n_inliers)
+				drop[i] = 1;
+			else
+				drop[j] = 1;
+		}
 	std::vector<cl_detection> kept;
 	for (size_t i = 0; i < dets.size(); i++)
 		if (!drop[i])
 			kept.push_back(dets[i]);
 	/* leftovers explained by some detection (a split part's other half) are not unknown */
 	int unknown = 0;
-	const Pose T_Q_P = s.T_P_Q.inverse();
 	for (const ClusterResult &r : res)
 		for (const auto &lv : r.leftovers) {
 			size_t explained = 0;

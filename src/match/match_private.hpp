@@ -73,6 +73,10 @@ struct RestFace {
 	double top_angle;   /* principal axis of the footprint in S, rad */
 	double aniso;       /* ratio of the footprint's principal extents (>= 1) */
 	double area;        /* supporting face area, mm^2 */
+	/* top-view height map in S (cell = the matcher's voxel): for translation votes on fragments */
+	double mx0 = 0, my0 = 0, mcell = 1;
+	int mw = 0, mh = 0, mcells = 0;
+	std::vector<float> map;
 };
 
 struct Model {
@@ -101,6 +105,8 @@ int model_finish(Model &m, double spacing);
 int model_from_mesh(Model &m, const cl_mesh *mesh);
 int model_from_cloud(Model &m, const cl_cloud *cloud);
 int model_set_symmetry(Model &m, const cl_match_symmetry *sym);
+/* The faces' top-view height maps at `cell` mm. */
+void model_face_maps(Model &m, double cell);
 
 /* The pose T S (S among the model's symmetries, about its centre) whose rotation is nearest to Rref. */
 Pose nearest_equivalent(const Model &m, const Pose &T, const Mat3 &Rref);

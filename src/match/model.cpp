@@ -588,6 +588,37 @@ int model_from_cloud(Model &m, const cl_cloud *cloud)
 	return 0;
 }
 
+void model_face_maps(Model &m, double cell)
+{
+	size_t n = m.hm.size() / 3;
+	for (RestFace &f : m.faces) {
+		std::vector<Vec3> q(n);
+		double x0 = 1e300, y0 = 1e300, x1 = -1e300, y1 = -1e300;
+		for (size_t i = 0; i < n; i++) {
+			q[i] = f.T_S_M * Vec3(m.hm[3 * i], m.hm[3 * i + 1], m.hm[3 * i + 2]);
+			x0 = std::min(x0, q[i][0]);
+			y0 = std::min(y0, q[i][1]);
+			x1 = std::max(x1, q[i][0]);
+			y1 = std::max(y1, q[i][1]);
+		}
+		f.mcell = cell;
+		f.mx0 = x0;
+		f.my0 = y0;
+		f.mw = (int)std::floor((x1 - x0) / cell) + 1;
+		f.mh = (int)std::floor((y1 - y0) / cell) + 1;
+		f.map.assign((size_t)f.mw * f.mh, NAN);
+		for (const Vec3 &p : q) {
+			int ix = (int)((p[0] - x0) / cell), iy = (int)((p[1] - y0) / cell);
+			float &h = f.map[(size_t)iy * f.mw + ix];
+			if (!(h >= p[2]))
+				h = (float)p[2];
+		}
+		f.mcells = 0;
+		for (float h : f.map)
+			f.mcells += !std::isnan(h);
+	}
+}
+
 /* ---- symmetry ---- */
 
 static Mat3 axis_rot(const Vec3 &a, double ang)

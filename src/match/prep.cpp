@@ -185,16 +185,26 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud)
 				}
 		block[v] = b;
 	}
-	/* and voxels holding too few points of their own (stray points beside a surface) */
-	double med = 0, medc = 0;
-	if (nv) {
-		std::vector<uint32_t> tmp(block);
-		std::nth_element(tmp.begin(), tmp.begin() + nv / 2, tmp.end());
-		med = tmp[nv / 2];
-		tmp = cnt;
-		std::nth_element(tmp.begin(), tmp.begin() + nv / 2, tmp.end());
-		medc = tmp[nv / 2];
-	}
+	/* and voxels holding too few points of their own (stray points beside a surface). The references are
+	 * point-weighted medians (the population of the voxel a typical point lies in), so that scattered
+	 * outliers, each alone in its voxel, cannot drag the reference down however many voxels they fill. */
+	auto weighted_median = [&](const std::vector<uint32_t> &val) {
+		std::vector<std::pair<uint32_t, uint32_t>> vw(nv);
+		uint64_t total = 0;
+		for (size_t v = 0; v < nv; v++) {
+			vw[v] = { val[v], cnt[v] };
+			total += cnt[v];
+		}
+		std::sort(vw.begin(), vw.end());
+		uint64_t acc = 0;
+		for (const auto &x : vw) {
+			acc += x.second;
+			if (2 * acc >= total)
+				return (double)x.first;
+		}
+		return 0.0;
+	};
+	double med = nv ? weighted_median(block) : 0, medc = nv ? weighted_median(cnt) : 0;
 	const double bmin = std::max(3.0, prm.outlier_ratio * med), cmin = prm.outlier_ratio * medc;
 	s.vcluster.assign(nv, -1);
 	std::vector<int32_t> parent(nv);
