@@ -171,11 +171,12 @@ static int move_progress(struct daemon *d)
 	return o == CL_OUTCOME_DONE ? 1 : -1;
 }
 
-static cl_tf sweep_pose(const struct daemon *d, double x)
+/* The flange over the pallet at (x, y), sweep height: its axis pointing down (180 degrees about x), turned by
+ * the sweep's yaw about the vertical. */
+cl_tf cycle_sweep_pose(const struct daemon *d, const double xy[2])
 {
-	/* flange axis pointing down: 180 degrees about x */
-	double t[3] = { x, d->sweep_y, d->sweep_height };
-	cl_tf T_P_T = cl_tf_from_rpy(M_PI, 0, 0, t);
+	double t[3] = { xy[0], xy[1], d->sweep_height };
+	cl_tf T_P_T = cl_tf_from_rpy(M_PI, 0, d->sweep_yaw, t);
 	return cl_tf_mul(&d->cell.T_W_P, &T_P_T);
 }
 
@@ -191,6 +192,10 @@ static void drain_ring(struct daemon *d)
 				cl_cloud_push(&d->cloud, xyz, NULL);
 			}
 		d->times.frames++;
+		d->times.dropped.no_line += p->dropped.no_line;
+		d->times.dropped.invalid += p->dropped.invalid;
+		d->times.dropped.grazing += p->dropped.grazing;
+		d->times.dropped.outside += p->dropped.outside;
 		cl_ringbuf_release(d->ring);
 	}
 }
@@ -200,7 +205,8 @@ static void start_scan(struct daemon *d)
 	drain_ring(d); /* whatever was left over from before */
 	d->cloud.n = 0;
 	d->times.frames = 0;
-	cl_tf a = sweep_pose(d, d->sweep_x0);
+	memset(&d->times.dropped, 0, sizeof d->times.dropped);
+	cl_tf a = cycle_sweep_pose(d, d->sweep_start);
 	set_state(d, ST_SCAN_GOTO);
 	send_move(d, CL_CMD_MOVE_TO, &a, NULL, d->move_speed);
 }
@@ -322,7 +328,7 @@ static void next_step(struct daemon *d)
 	while (s < d->recipe->n_steps && d->step_done[s])
 		s++;
 	if (s == d->recipe->n_steps) {
-		cl_tf home = sweep_pose(d, d->sweep_x0);
+		cl_tf home = cycle_sweep_pose(d, d->sweep_start);
 		set_state(d, ST_HOME);
 		send_move(d, CL_CMD_MOVE_TO, &home, NULL, d->move_speed);
 		return;
@@ -561,7 +567,7 @@ void cycle_tick(struct daemon *d)
 		d->times.t_sweep_start = now;
 		d->times.camera_errors_at_start = atomic_load(&d->acq.c.camera_errors);
 		{
-			cl_tf a = sweep_pose(d, d->sweep_x0), b = sweep_pose(d, d->sweep_x1);
+			cl_tf a = cycle_sweep_pose(d, d->sweep_start), b = cycle_sweep_pose(d, d->sweep_end);
 			set_state(d, ST_SCAN_SWEEP);
 			send_move(d, CL_CMD_SWEEP, &a, &b, d->sweep_speed);
 		}
@@ -587,8 +593,13 @@ void cycle_tick(struct daemon *d)
 		{
 			bool camera_trouble = atomic_load(&d->acq.c.camera_errors) != d->times.camera_errors_at_start || !atomic_load(&d->acq.camera_ok);
 			double sweep_s = (double)(d->times.t_sweep_end - d->times.t_sweep_start) / 1e9;
-			cl_info("cycle %llu: sweep %.2f s, %llu profiles, %zu points%s", (unsigned long long)d->cycle, sweep_s,
-				(unsigned long long)d->times.frames, d->cloud.n, camera_trouble ? ", camera lost during it" : "");
+			const cl_tri_counts *dr = &d->times.dropped;
+			cl_info("cycle %llu: sweep %.2f s, %llu profiles, %zu points (dropped: %u no line, %u invalid, %u grazing, "
+				"%u outside the workspace; %llu frames without a pose)%s",
+				(unsigned long long)d->cycle, sweep_s, (unsigned long long)d->times.frames, d->cloud.n, dr->no_line,
+				dr->invalid, dr->grazing, dr->outside,
+				(unsigned long long)(atomic_load(&d->acq.c.no_pose) + atomic_load(&d->acq.c.pose_late)),
+				camera_trouble ? ", camera lost during it" : "");
 			jrec(d, "scan", json_pack("{s:I, s:I, s:b, s:i}", "profiles", (json_int_t)d->times.frames, "points",
 						  (json_int_t)d->cloud.n, "camera_lost", camera_trouble, "rescan", d->rescans));
 			if (camera_trouble || d->times.frames == 0) {
@@ -603,6 +614,12 @@ void cycle_tick(struct daemon *d)
 			}
 		}
 		d->times.points = d->cloud.n;
+		if (d->scan_dir[0]) {
+			char path[700];
+			snprintf(path, sizeof path, "%s/scan-%06llu.ply", d->scan_dir, (unsigned long long)d->cycle);
+			if (cl_cloud_write_ply(path, &d->cloud, CL_PLY_BINARY_LE) < 0)
+				cl_warn("saving the scan: %s", cl_err_msg());
+		}
 		start_match(d);
 		break;
 	case ST_MATCH:

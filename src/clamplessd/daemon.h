@@ -93,6 +93,9 @@ enum cycle_state {
 };
 
 const char *cycle_state_name(enum cycle_state s);
+struct daemon;
+/* The flange over the pallet at (x, y) in P, sweep height, axis down, turned by the sweep's yaw: T_W_T. */
+cl_tf cycle_sweep_pose(const struct daemon *d, const double xy[2]);
 
 struct cycle_times {
 	int64_t t_begin, t_sweep_start, t_sweep_end, t_match_start, t_match_end, t_first_target, t_end;
@@ -100,6 +103,7 @@ struct cycle_times {
 	double extract_ms, match_ms; /* extract_ms: the acquisition's running total when the cycle began */
 	uint64_t camera_errors_at_start;
 	uint64_t frames, points;
+	cl_tri_counts dropped; /* why profile entries gave no point, summed over the scan */
 };
 
 #define MAX_PARTS 64
@@ -124,12 +128,13 @@ struct daemon {
 	uint32_t robot_ms_last;
 	int64_t robot_ms_high;
 	const char *journal_path;
+	char scan_dir[512]; /* daemon.scan_dir: each scan's cloud is written there as PLY ("": not kept) */
 	cl_ringbuf *ring;
 	struct acquisition acq;
 	int poll_timer;
 
 	/* configuration of the cycle */
-	double sweep_height, sweep_x0, sweep_x1, sweep_y, sweep_speed, move_speed, approach_speed;
+	double sweep_height, sweep_start[2], sweep_end[2], sweep_yaw, sweep_speed, move_speed, approach_speed;
 	int vacuum_timeout_ms, settle_ms, motion_timeout_ms;
 	int max_cycles;       /* stop after this many cycles (0: run forever) */
 	double alarm_reset_s; /* leave ALARM by itself after this long (0: wait for a person) */

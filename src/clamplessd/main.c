@@ -8,6 +8,7 @@
 #include "clampless/version.h"
 
 #include <errno.h>
+#include <math.h>
 #include <getopt.h>
 #include <signal.h>
 #include <stdio.h>
@@ -110,7 +111,7 @@ static int load_settings(struct daemon *d)
 {
 	static const char *const known[] = { "recipe", "journal", "cycles", "poll_ms", "settle_ms", "vacuum_timeout_ms",
 					      "motion_timeout_ms", "move_speed_mm_s", "approach_speed_mm_s", "ring_slots",
-					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", NULL };
+					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", NULL };
 	int rc;
 	if ((rc = cl_config_check_keys(d->cfg, "daemon", known)) < 0)
 		return rc;
@@ -126,12 +127,17 @@ static int load_settings(struct daemon *d)
 	cl_match_params_default(&d->match_params);
 	long long v;
 	double x;
-	if ((rc = cl_config_double(d->cfg, "sweep.height", 300, 50, 2000, &d->sweep_height)) < 0 ||
-	    (rc = cl_config_double(d->cfg, "sweep.x_start", -235, -5000, 5000, &d->sweep_x0)) < 0 ||
-	    (rc = cl_config_double(d->cfg, "sweep.x_end", 165, -5000, 5000, &d->sweep_x1)) < 0 ||
-	    (rc = cl_config_double(d->cfg, "sweep.y", 130, -5000, 5000, &d->sweep_y)) < 0 ||
+	static const char *const sweep_keys[] = { "height", "yaw_deg", "start", "end", "speed_mm_s", NULL };
+	double yaw_deg;
+	if ((rc = cl_config_check_keys(d->cfg, "sweep", sweep_keys)) < 0 ||
+	    (rc = cl_config_require(d->cfg, "sweep.start")) < 0 || (rc = cl_config_require(d->cfg, "sweep.end")) < 0 ||
+	    (rc = cl_config_doubles(d->cfg, "sweep.start", d->sweep_start, 2)) < 0 ||
+	    (rc = cl_config_doubles(d->cfg, "sweep.end", d->sweep_end, 2)) < 0 ||
+	    (rc = cl_config_double(d->cfg, "sweep.height", 300, 50, 2000, &d->sweep_height)) < 0 ||
+	    (rc = cl_config_double(d->cfg, "sweep.yaw_deg", 0, -360, 360, &yaw_deg)) < 0 ||
 	    (rc = cl_config_double(d->cfg, "sweep.speed_mm_s", 100, 1, 2000, &d->sweep_speed)) < 0)
 		return rc;
+	d->sweep_yaw = yaw_deg * M_PI / 180;
 	if ((rc = cl_config_double(d->cfg, "daemon.move_speed_mm_s", 500, 1, 5000, &d->move_speed)) < 0 ||
 	    (rc = cl_config_double(d->cfg, "daemon.approach_speed_mm_s", 150, 1, 5000, &d->approach_speed)) < 0 ||
 	    (rc = cl_config_double(d->cfg, "daemon.alarm_reset_s", 0, 0, 86400, &d->alarm_reset_s)) < 0)
@@ -155,6 +161,11 @@ static int load_settings(struct daemon *d)
 	if ((rc = cl_config_int(d->cfg, "daemon.rt_priority", 0, 0, 99, &v)) < 0)
 		return rc;
 	d->acq.rt_priority = (int)v;
+	const char *scan_dir;
+	if ((rc = cl_config_string(d->cfg, "daemon.scan_dir", "", &scan_dir)) < 0)
+		return rc;
+	if (*scan_dir && (rc = cl_config_resolve_path(d->cfg, scan_dir, d->scan_dir, sizeof d->scan_dir)) < 0)
+		return rc;
 	return 0;
 }
 
