@@ -112,7 +112,7 @@ static json_t *io_json(const struct daemon *d)
 	json_t *T = json_array();
 	for (int k = 0; k < 16; k++)
 		json_array_append_new(T, json_real(m16[k]));
-	return json_pack("{s:b, s:f, s:o, s:o, s:s, s:s, s:i, s:i, s:o}", "valid", d->st_valid,
+	return json_pack("{s:b, s:f, s:o, s:o, s:s, s:s, s:i, s:i, s:o}", "valid", d->st_valid, "age_ms",
 			 d->st_valid ? (double)(now_ns() - st->host_ns) / 1e6 : -1.0, "inputs", in, "outputs", out,
 			 "robot_state", cl_cellmap_state_name(st->state), "robot_fault", cl_cellmap_fault_name(st->fault),
 			 "ack_seq", st->ack_seq, "done_seq", st->done_seq, "T_W_T", T);
@@ -215,12 +215,6 @@ static void send_frame(struct ctl *c, uint64_t conn, const json_t *id)
 
 /* ---- manual scan ---- */
 
-static cl_tf sweep_pose(const struct daemon *d, double x)
-{
-	double t[3] = { x, d->sweep_y, d->sweep_height };
-	cl_tf T_P_T = cl_tf_from_rpy(M_PI, 0, 0, t); /* flange axis pointing down, as the cycle sweeps */
-	return cl_tf_mul(&d->cell.T_W_P, &T_P_T);
-}
 
 static void *ms_match(void *arg)
 {
@@ -304,7 +298,7 @@ static void ms_step(struct ctl *c)
 		d->cloud.n = 0; /* the cycle's drain (still running in manual mode) fills it from the ring */
 		atomic_store(&d->acq.scanning, true);
 		{
-			cl_tf a = sweep_pose(d, d->sweep_x0), b = sweep_pose(d, d->sweep_x1);
+			cl_tf a = cycle_sweep_pose(d, d->sweep_start), b = cycle_sweep_pose(d, d->sweep_end);
 			if (ms_send(c, CL_CMD_SWEEP, &a, &b, d->sweep_speed) < 0)
 				return;
 		}
@@ -393,7 +387,7 @@ static int start_scan(struct ctl *c, uint64_t conn, const cl_ctl_req *req)
 	c->ms_conn = conn;
 	c->ms_id = req->id ? json_incref(req->id) : NULL;
 	c->ms = MS_GOTO;
-	cl_tf a = sweep_pose(d, d->sweep_x0);
+	cl_tf a = cycle_sweep_pose(d, d->sweep_start);
 	if (ms_send(c, CL_CMD_MOVE_TO, &a, NULL, d->move_speed) < 0)
 		return 0; /* answered */
 	return 1;
