@@ -634,6 +634,58 @@ static void extract_command(void **state)
 	free(img);
 }
 
+/* clamplessctl stripe renders what extract then finds, with the truth beside it */
+static void stripe_command(void **state)
+{
+	(void)state;
+	static char out[1 << 16], err[4096];
+	char args[768];
+	snprintf(args, sizeof args,
+		 "stripe '%s/s.png' --width 200 --height 100 --v0 40.3 --slope 0.05 --gap 10:20 "
+		 "--reflection 30:1.3:50:80 --truth '%s/t.csv'",
+		 tmpdir, tmpdir);
+	assert_int_equal(run_ctl(args, out, sizeof out, err, sizeof err), 0);
+	snprintf(args, sizeof args, "extract '%s/s.png' --out '%s/l.csv'", tmpdir, tmpdir);
+	assert_int_equal(run_ctl(args, out, sizeof out, err, sizeof err), 0);
+	char pt[160], pl[160];
+	snprintf(pt, sizeof pt, "%s/t.csv", tmpdir);
+	snprintf(pl, sizeof pl, "%s/l.csv", tmpdir);
+	FILE *ft = fopen(pt, "r"), *fl = fopen(pl, "r");
+	assert_non_null(ft);
+	assert_non_null(fl);
+	char a[256], b[256];
+	assert_non_null(fgets(a, sizeof a, ft));
+	assert_string_equal(a, "column,row\n");
+	assert_non_null(fgets(b, sizeof b, fl));
+	int n = 0;
+	while (fgets(a, sizeof a, ft) && fgets(b, sizeof b, fl)) {
+		int ca, cb;
+		char ra[64] = "", rb[64] = "";
+		assert_true(sscanf(a, "%d,%63[^,\n]", &ca, ra) >= 1);
+		assert_true(sscanf(b, "%d,%63[^,\n]", &cb, rb) >= 1);
+		assert_int_equal(ca, n);
+		assert_int_equal(cb, n);
+		if (n >= 10 && n < 20) {
+			assert_string_equal(ra, "");
+			assert_int_equal(strncmp(b + strcspn(b, ","), ",,", 2), 0); /* no line */
+		} else {
+			assert_true(fabs(atof(ra) - atof(rb)) < 0.1); /* also under the brighter glint */
+		}
+		n++;
+	}
+	assert_int_equal(n, 200);
+	fclose(ft);
+	fclose(fl);
+	assert_int_equal(run_ctl("stripe --help", out, sizeof out, err, sizeof err), 0);
+	assert_non_null(strstr(out, "usage: clamplessctl stripe"));
+	assert_int_equal(run_ctl("stripe x.pgm --sigma fat", out, sizeof out, err, sizeof err), 2);
+	assert_non_null(strstr(err, "--sigma: 'fat' is not a number"));
+	assert_int_equal(run_ctl("stripe x.pgm --gap 9:3", out, sizeof out, err, sizeof err), 2);
+	snprintf(args, sizeof args, "stripe '%s/x.bmp'", tmpdir);
+	assert_int_equal(run_ctl(args, out, sizeof out, err, sizeof err), 1);
+	assert_non_null(strstr(err, ".pgm or .png"));
+}
+
 int main(void)
 {
 	const struct CMUnitTest tests[] = {
@@ -651,6 +703,7 @@ int main(void)
 		cmocka_unit_test(bad_arguments),
 		cmocka_unit_test(params_from_config),
 		cmocka_unit_test_setup_teardown(extract_command, setup_dir, teardown_dir),
+		cmocka_unit_test_setup_teardown(stripe_command, setup_dir, teardown_dir),
 	};
 	return cmocka_run_group_tests(tests, NULL, NULL);
 }
