@@ -12,6 +12,9 @@
 #include <string.h>
 #include <sys/stat.h>
 
+/* Coordinates beyond a kilometre are garbage (a corrupt or wrongly scaled file), not a part. */
+#define COORD_MAX_MM 1e6
+
 /* ---------------------------------------------------------------------------------------------------------
  * whole-file buffer */
 
@@ -494,6 +497,11 @@ static int stl_binary(const struct buf *b, cl_mesh *m)
 				cl_mesh_finish(m);
 				return cl_errorf(-CL_EFORMAT, "%s: triangle %u: non-finite coordinate (%g)", b->path, t, x);
 			}
+			if (fabs(x) > COORD_MAX_MM) {
+				cl_mesh_finish(m);
+				return cl_errorf(-CL_ERANGE, "%s: triangle %u: coordinate %g mm out of range (|x| <= %g)",
+						 b->path, t, x, COORD_MAX_MM);
+			}
 			m->vertices[9 * (size_t)t + k] = x;
 		}
 		for (int k = 0; k < 3; k++)
@@ -555,6 +563,9 @@ static int lex_number(struct lex *l, uint32_t facet, double *out)
 	if (!isfinite(v))
 		return cl_errorf(-CL_EFORMAT, "%s:%d: facet %u: non-finite coordinate '%.40s'", l->b->path, l->line,
 				 facet, tok);
+	if (fabs(v) > COORD_MAX_MM)
+		return cl_errorf(-CL_ERANGE, "%s:%d: facet %u: coordinate %g mm out of range (|x| <= %g)", l->b->path,
+				 l->line, facet, v, COORD_MAX_MM);
 	*out = v;
 	return 0;
 }
@@ -681,8 +692,10 @@ static int read_stl(const struct buf *b, cl_mesh *m)
 	uint32_t before = m->n_vertices;
 	rc = cl_mesh_weld(m, 1e-5);
 	if (rc < 0) {
+		char msg[256];
+		snprintf(msg, sizeof msg, "%s", cl_err_msg());
 		cl_mesh_finish(m);
-		return rc;
+		return cl_errorf(rc, "%s: %s", b->path, msg);
 	}
 	cl_debug("%s: STL %u triangles, %u -> %u vertices after welding", b->path, m->n_triangles, before,
 		 m->n_vertices);
@@ -1139,9 +1152,10 @@ static int read_ply_mesh(const struct buf *b, cl_mesh *m)
 			if (e == ev) {
 				for (int k = 0; k < 3; k++) {
 					double x = vals[xyz[k]];
-					if (!isfinite(x) || fabs(x) > 3e38) {
-						rc = cl_errorf(-CL_EFORMAT, "%s: vertex %llu: non-finite coordinate %s = %g",
-							       b->path, (unsigned long long)r, xyz_names[k], x);
+					if (!isfinite(x) || fabs(x) > COORD_MAX_MM) {
+						rc = cl_errorf(-CL_EFORMAT, "%s: vertex %llu: %s coordinate %s = %g",
+							       b->path, (unsigned long long)r,
+							       isfinite(x) ? "out-of-range" : "non-finite", xyz_names[k], x);
 						goto fail;
 					}
 					m->vertices[3 * r + k] = (float)x;
@@ -1381,9 +1395,10 @@ int cl_cloud_read_ply(const char *path, cl_cloud *out)
 			float p[3], q[3];
 			for (int k = 0; k < 3; k++) {
 				double x = vals[xyz[k]];
-				if (!isfinite(x) || fabs(x) > 3e38) {
-					rc = cl_errorf(-CL_EFORMAT, "%s: vertex %llu: non-finite coordinate %s = %g", path,
-						       (unsigned long long)r, xyz_names[k], x);
+				if (!isfinite(x) || fabs(x) > COORD_MAX_MM) {
+					rc = cl_errorf(-CL_EFORMAT, "%s: vertex %llu: %s coordinate %s = %g", path,
+						       (unsigned long long)r, isfinite(x) ? "out-of-range" : "non-finite",
+						       xyz_names[k], x);
 					goto fail;
 				}
 				p[k] = (float)x;

@@ -22,9 +22,9 @@ static char tmpdir[256];
 
 static const char *tpath(const char *name)
 {
-	static char p[4][512];
+	static char p[8][512];
 	static int i;
-	i = (i + 1) % 4;
+	i = (i + 1) % 8;
 	snprintf(p[i], sizeof p[i], "%s/%s", tmpdir, name);
 	return p[i];
 }
@@ -697,6 +697,58 @@ static void shipped_models(void **state)
 	}
 }
 
+/* Every prefix of a good file, and the good file with bytes flipped, reads cleanly or fails with a message
+ * naming the file: never a crash (this runs under ASan/UBSan in `make check SAN=1`). */
+static void every_truncation(void **state)
+{
+	(void)state;
+	cl_mesh m;
+	make_box(&m, 1, 2, 3);
+	const char *src[4] = { tpath("t_bin.stl"), tpath("t_ascii.stl"), tpath("t_bin.ply"), tpath("t_ascii.ply") };
+	assert_int_equal(cl_mesh_write_stl(src[0], &m, false, NULL), 0);
+	assert_int_equal(cl_mesh_write_stl(src[1], &m, true, NULL), 0);
+	assert_int_equal(cl_mesh_write_ply(src[2], &m, false), 0);
+	assert_int_equal(cl_mesh_write_ply(src[3], &m, true), 0);
+	cl_mesh_finish(&m);
+	const char *cut = tpath("cut.bin");
+	unsigned seed = 12345;
+	cl_log_set_level(CL_LOG_ERR);
+	for (int f = 0; f < 4; f++) {
+		size_t n;
+		unsigned char *b = read_bytes(src[f], &n);
+		for (size_t len = 0; len < n; len++) {
+			write_bytes(cut, b, len);
+			cl_mesh r;
+			int rc = cl_mesh_read(cut, &r);
+			if (rc < 0)
+				assert_non_null(strstr(cl_err_msg(), cut));
+			else
+				assert_true(r.n_triangles > 0 && r.n_triangles <= 12); /* an ASCII cut at a facet boundary */
+			cl_mesh_finish(&r);
+			cl_cloud c = { 0 };
+			if (f >= 2 && cl_cloud_read_ply(cut, &c) < 0)
+				assert_non_null(strstr(cl_err_msg(), cut));
+			cl_cloud_finish(&c);
+		}
+		for (int k = 0; k < 300; k++) {
+			unsigned char *c = malloc(n);
+			memcpy(c, b, n);
+			for (int j = 0; j < 3; j++) {
+				seed = seed * 1103515245u + 12345u;
+				c[(seed >> 8) % n] ^= (unsigned char)(1u << ((seed >> 4) & 7));
+			}
+			write_bytes(cut, c, n);
+			cl_mesh r;
+			if (cl_mesh_read(cut, &r) < 0 && !strstr(cl_err_msg(), cut))
+				fail_msg("file %d flip %d: message without the file name: %s", f, k, cl_err_msg());
+			cl_mesh_finish(&r);
+			free(c);
+		}
+		free(b);
+	}
+	cl_log_set_level(CL_LOG_INFO);
+}
+
 static int setup(void **state)
 {
 	(void)state;
@@ -719,7 +771,7 @@ int main(void)
 		cmocka_unit_test(round_trips),   cmocka_unit_test(hand_written),
 		cmocka_unit_test(bad_meshes),    cmocka_unit_test(non_manifold_warns),
 		cmocka_unit_test(clouds),        cmocka_unit_test(bad_clouds),
-		cmocka_unit_test(shipped_models),
+		cmocka_unit_test(shipped_models), cmocka_unit_test(every_truncation),
 	};
 	return cmocka_run_group_tests(tests, setup, teardown);
 }
