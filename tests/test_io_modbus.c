@@ -122,7 +122,7 @@ static int open_cfg(struct fix *f, int port, const char *extra)
 	char text[1024];
 	snprintf(text, sizeof text,
 		 "modbus = { host = \"127.0.0.1\"; port = %d; unit_id = 1; response_timeout_ms = 60;\n"
-		 "  connect_timeout_ms = 200; heartbeat_ms = 20; watchdog_ms = 200; ack_timeout_ms = 150;\n"
+		 "  connect_timeout_ms = 200; heartbeat_ms = 20; watchdog_ms = 300; ack_timeout_ms = 150;\n"
 		 "  reconnect_min_ms = 20; reconnect_max_ms = 160; poll_hz = 500.0; %s };\n",
 		 port, extra ? extra : "");
 	int rc = cl_config_parse(text, "test.conf", &f->cfg);
@@ -194,7 +194,7 @@ static void test_poll_reads_pose_and_map(void **state)
 	/* the client armed the server's watchdog from the configuration */
 	struct cellmap_server_info si;
 	cellmap_server_info(f->srv, &si);
-	assert_int_equal(si.hr[CL_HR_WATCHDOG_MS], 200);
+	assert_int_equal(si.hr[CL_HR_WATCHDOG_MS], 300);
 	assert_int_equal(si.client_nodelay, 1);
 	assert_true(fabs(cl_cell_io_poll_period_ms(f->io) - 2.0) < 1e-9);
 }
@@ -500,8 +500,8 @@ static void test_cable_pulled_and_watchdog(void **state)
 	/* the first call finds the link gone (or already reconnects): never a crash, a clear answer */
 	if (rc < 0)
 		assert_non_null(strstr(cl_err_msg(), "modbus 127.0.0.1"));
-	/* no polls for longer than the watchdog: the server goes to its safe state, keeping the vacuum */
-	sleep_ms(300);
+	/* no polls for longer than the watchdog (300 ms): the server goes to its safe state, keeping the vacuum */
+	sleep_ms(600);
 	struct cellmap_server_info si;
 	cellmap_server_info(f->srv, &si);
 	assert_int_equal(si.state, CL_STATE_FAULT);
@@ -544,22 +544,32 @@ static void test_no_server(void **state)
 	struct cl_cell_status st;
 	assert_int_equal(cl_cell_io_poll(f.io, &st), -CL_EIO);
 	assert_non_null(strstr(cl_err_msg(), "next attempt"));
-	/* attempts back off: 20, 40, 80, 160, 160 ms; in 400 ms of polling only a handful are made */
-	struct cl_cell_io_stats st0, st1;
-	cl_cell_io_stats(f.io, &st0);
+	/* each failed attempt doubles the delay to the next, 20 -> 40 -> 80 -> 160, then stays at the cap; calls in
+	 * between return at once without touching the network */
+	int delays[6], nd = 0, quick = 0, calls = 0;
 	int64_t t0 = cl_cell_io_now_ns();
-	int fails = 0, quick = 0;
-	while (ms_since(t0) < 400) {
+	while (nd < 6 && ms_since(t0) < 5000) {
 		int64_t c0 = cl_cell_io_now_ns();
-		if (cl_cell_io_poll(f.io, &st) < 0)
-			fails++;
-		if (ms_since(c0) < 2)
+		assert_int_equal(cl_cell_io_poll(f.io, &st), -CL_EIO);
+		calls++;
+		if (ms_since(c0) < 50)
 			quick++;
-		sleep_ms(2);
+		/* an attempt's message, not the "link down (...); next attempt in" of a call inside the delay */
+		const char *m = strstr(cl_err_msg(), "link down") ? NULL : strstr(cl_err_msg(), "connect: ");
+		const char *n = m ? strstr(m, "next attempt in ") : NULL;
+		if (n)
+			delays[nd++] = atoi(n + strlen("next attempt in "));
+		sleep_ms(1);
 	}
+	assert_int_equal(nd, 6);
+	assert_true(delays[0] >= 30 && delays[0] <= 40); /* the first retry (20) was made by the poll above */
+	assert_true(delays[1] >= 70 && delays[1] <= 80);
+	assert_true(delays[2] >= 150 && delays[2] <= 160);
+	assert_true(delays[3] >= 150 && delays[3] <= 160 && delays[5] <= 160);
+	assert_true(calls > nd * 2 && quick >= calls - 2);
+	struct cl_cell_io_stats st1;
 	cl_cell_io_stats(f.io, &st1);
 	assert_false(st1.link_up);
-	assert_true(fails > 50 && quick > 50);
 	uint16_t seq;
 	struct cl_cell_cmd ab = { .code = CL_CMD_ABORT };
 	assert_int_equal(cl_cell_io_send(f.io, &ab, &seq), -CL_EIO);

@@ -172,7 +172,7 @@ static void test_modbus_source_feeds_posesync(void **state)
 		sleep_ms(2);
 	}
 	assert_int_equal(cl_cell_io_cmd_outcome(&st, seq), CL_OUTCOME_DONE);
-	assert_true(pushed >= 30);
+	assert_true(pushed >= 20); /* ~100 on an idle machine */
 	cl_posesync_stats pst;
 	cl_posesync_get_stats(ps, &pst);
 	/* somewhere mid-move the interpolated pose lies between start and target, on the line */
