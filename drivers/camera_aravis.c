@@ -22,10 +22,16 @@
 #include <stdlib.h>
 #include <string.h>
 #include <strings.h>
+#include <time.h>
 
 #define MAX_BUFFERS 64
 
 static const char *const trigger_names[] = { "freerun", "software", "line", NULL };
+/* Where the camera's timestamps live: its own free-running clock (mapped by cl_camclock), the host's
+ * CLOCK_REALTIME or CLOCK_TAI (a camera synchronised to the host by PTP, or Aravis' fake camera, which stamps
+ * with the host's real time), or none usable (the host time the frame's first packet arrived). */
+enum { TS_CAMERA, TS_REALTIME, TS_TAI, TS_ARRIVAL };
+static const char *const timestamp_names[] = { "camera", "realtime", "tai", "arrival", NULL };
 
 struct settings {
 	char id[128];
@@ -34,6 +40,7 @@ struct settings {
 	enum cl_pixfmt format;
 	double fps, exposure_us, gain_db; /* < 0: leave the camera's own */
 	int trigger;
+	int timestamp;
 	int n_buffers;
 	int packet_size; /* 0: negotiate */
 	int packet_delay_ns;
@@ -83,7 +90,7 @@ static int read_settings(const cl_config *cfg, const char *sec, struct settings 
 					     "trigger_source", "buffers", "packet_size", "packet_delay_ns",
 					     "packet_resend", "packet_timeout_us", "frame_retention_us",
 					     "socket_buffer_size", "packet_socket", "realtime", "realtime_priority",
-					     "timestamp_max_drift_ppm", NULL };
+					     "timestamp", "timestamp_max_drift_ppm", NULL };
 	int rc = cl_config_check_keys(cfg, sec, known);
 	if (rc < 0)
 		return rc;
@@ -135,6 +142,8 @@ static int read_settings(const cl_config *cfg, const char *sec, struct settings 
 	if ((rc = cl_config_double(cfg, KEY("timestamp_max_drift_ppm"), 100, 0.1, 10000, &s->max_drift_ppm)) < 0)
 		return rc;
 	if ((rc = cl_config_enum(cfg, KEY("trigger"), trigger_names, CL_TRIGGER_FREERUN, &s->trigger)) < 0)
+		return rc;
+	if ((rc = cl_config_enum(cfg, KEY("timestamp"), timestamp_names, TS_CAMERA, &s->timestamp)) < 0)
 		return rc;
 	if ((rc = cl_config_string(cfg, KEY("trigger_source"), "Line0", &str)) < 0)
 		return rc;
@@ -519,8 +528,21 @@ static int aravis_next(cl_camera *cam, cl_frame *out, int timeout_ms)
 		out->format = a->s.format;
 		out->frame_id = id;
 		/* The system timestamp is the host's CLOCK_REALTIME when the frame's first packet arrived. */
-		int64_t host = cl_camera_realtime_to_mono_ns((int64_t)arv_buffer_get_system_timestamp(b));
-		out->t_ns = cl_camclock_map(&a->clock, (int64_t)arv_buffer_get_timestamp(b), host);
+		int64_t host = cl_camera_clock_to_mono_ns(CLOCK_REALTIME, (int64_t)arv_buffer_get_system_timestamp(b));
+		int64_t cam_ts = (int64_t)arv_buffer_get_timestamp(b);
+		switch (a->s.timestamp) {
+		case TS_REALTIME:
+			out->t_ns = cam_ts ? cl_camera_clock_to_mono_ns(CLOCK_REALTIME, cam_ts) : host;
+			break;
+		case TS_TAI:
+			out->t_ns = cam_ts ? cl_camera_clock_to_mono_ns(CLOCK_TAI, cam_ts) : host;
+			break;
+		case TS_ARRIVAL:
+			out->t_ns = host;
+			break;
+		default:
+			out->t_ns = cl_camclock_map(&a->clock, cam_ts, host);
+		}
 		out->buffer = (uint32_t)(sl - a->slots);
 		atomic_fetch_add_explicit(&a->complete, 1, memory_order_relaxed);
 		return 0;

@@ -241,14 +241,14 @@ int64_t cl_camera_now_ns(void)
 	return (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
 }
 
-int64_t cl_camera_realtime_to_mono_ns(int64_t realtime_ns)
+int64_t cl_camera_clock_to_mono_ns(int clock_id, int64_t ns)
 {
 	struct timespec m, r;
 	/* vDSO calls, no system call: fine on the acquisition path. */
 	clock_gettime(CLOCK_MONOTONIC, &m);
-	clock_gettime(CLOCK_REALTIME, &r);
+	clock_gettime((clockid_t)clock_id, &r);
 	int64_t off = ((int64_t)r.tv_sec - m.tv_sec) * 1000000000 + (r.tv_nsec - m.tv_nsec);
-	return realtime_ns - off;
+	return ns - off;
 }
 
 void cl_camclock_init(cl_camclock *c, double max_drift_ppm, int64_t reset_ns)

@@ -2,9 +2,11 @@
  * pattern encodes the frame number in every pixel (so a frame with any stale or missing packet is caught), and
  * the arv-fake-gv-camera-0.8 program (aravis-tools) started as a child, killed mid-stream and started again.
  *
- * A GigE Vision camera listens on UDP port 3956 of its address, and every fake camera here binds
- * 127.0.0.1:3956: the test takes /tmp/clampless-gige-127.0.0.1.lock (flock) and waits for the port to be
- * free, so that it never talks to someone else's fake camera (cellsim takes the same lock). */
+ * A GigE Vision camera listens on UDP port 3956 of its address, and every fake camera binds 127.0.0.1:3956
+ * with address reuse: two on one loopback answer each other's clients. So the test first moves into a network
+ * namespace of its own (unshare(CLONE_NEWNET), root only) whose loopback nobody else sees; without the
+ * privilege it falls back to the shared loopback, takes /tmp/clampless-gige-127.0.0.1.lock and waits for the
+ * port to be free. */
 #include "clampless/camera.h"
 #include "clampless/config.h"
 #include "clampless/error.h"
@@ -20,13 +22,17 @@
 #include <arpa/inet.h>
 #include <errno.h>
 #include <fcntl.h>
+#include <math.h>
 #include <netinet/in.h>
 #include <signal.h>
 #include <stdatomic.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <net/if.h>
+#include <sched.h>
 #include <sys/file.h>
+#include <sys/ioctl.h>
 #include <sys/socket.h>
 #include <sys/wait.h>
 #include <time.h>
@@ -67,9 +73,44 @@ static int port_busy(void)
 	return busy;
 }
 
+/* Before each test: nobody else's camera on the port (a cellsim started meanwhile, outside the lock). */
+static int setup(void **state)
+{
+	(void)state;
+	for (int i = 0; i < 300 && port_busy(); i++)
+		usleep(100000);
+	if (port_busy()) {
+		fprintf(stderr, "127.0.0.1:3956 is held by another process for 30 s; cannot test\n");
+		return -1;
+	}
+	return 0;
+}
+
+/* A loopback of our own: a new network namespace, its lo brought up (127.0.0.1 comes with it). Must run before
+ * any thread exists, since the namespace is per thread and inherited by the threads created after. */
+static int private_loopback(void)
+{
+	if (unshare(CLONE_NEWNET) < 0)
+		return -errno;
+	int s = socket(AF_INET, SOCK_DGRAM, 0);
+	struct ifreq ifr;
+	memset(&ifr, 0, sizeof ifr);
+	snprintf(ifr.ifr_name, sizeof ifr.ifr_name, "lo");
+	int rc = ioctl(s, SIOCGIFFLAGS, &ifr);
+	ifr.ifr_flags |= IFF_UP | IFF_RUNNING;
+	if (rc == 0)
+		rc = ioctl(s, SIOCSIFFLAGS, &ifr);
+	close(s);
+	return rc < 0 ? -errno : 0;
+}
+
 static int group_setup(void **state)
 {
 	(void)state;
+	snprintf(serial, sizeof serial, "CLT%d", (int)getpid());
+	if (private_loopback() == 0)
+		return 0;
+	fprintf(stderr, "no private network namespace (not root?): sharing 127.0.0.1 under a lock\n");
 	int fd = open("/tmp/clampless-gige-127.0.0.1.lock", O_RDWR | O_CREAT, 0666);
 	if (fd < 0 || flock(fd, LOCK_EX) < 0)
 		return -1;
@@ -80,14 +121,15 @@ static int group_setup(void **state)
 		fprintf(stderr, "127.0.0.1:3956 is held by a process outside the lock; cannot test\n");
 		return -1;
 	}
-	snprintf(serial, sizeof serial, "CLT%d", (int)getpid());
 	return 0;
 }
 
 /* ---- the known pattern ---- */
 
+#define NFILL 4096
 struct pattern {
-	atomic_ulong k; /* frames drawn */
+	atomic_ulong k;                /* frames drawn */
+	_Atomic int64_t fill_ns[NFILL]; /* CLOCK_MONOTONIC when frame k was drawn (just after the camera stamped it) */
 };
 
 static uint8_t pat(uint64_t k, uint32_t x, uint32_t y)
@@ -104,6 +146,7 @@ static void fill(ArvBuffer *b, void *data, guint32 exposure_us, guint32 gain, Ar
 	(void)gain;
 	struct pattern *p = data;
 	uint64_t k = atomic_fetch_add(&p->k, 1);
+	atomic_store(&p->fill_ns[k % NFILL], cl_camera_now_ns());
 	uint8_t *d = (uint8_t *)arv_buffer_get_data(b, NULL); /* 0.8.26 reports size 0 here; the memory is there */
 	uint32_t w = (uint32_t)arv_buffer_get_image_width(b), h = (uint32_t)arv_buffer_get_image_height(b);
 	int wide = pf == ARV_PIXEL_FORMAT_MONO_16;
@@ -236,7 +279,7 @@ static void test_not_found(void **state)
 static void test_stream_intact(void **state)
 {
 	(void)state;
-	struct pattern p;
+	static struct pattern p;
 	ArvGvFakeCamera *fc = fake_start(&p);
 	cl_camera *cam = NULL;
 	assert_int_equal(open_cam(&cam, "id = \"%s\"; width = 1600; height = 1200; fps = 100.0; buffers = 8;", "127.0.0.1"), 0);
@@ -247,7 +290,7 @@ static void test_stream_intact(void **state)
 	assert_int_equal(cl_camera_start(cam), -CL_ESTATE);
 	const int n = 160; /* the fake camera's ids start at 65401: this crosses 65535 -> 1 */
 	uint64_t first_id = 0, prev_id = 0;
-	int64_t prev_t = 0, prev_k = -1;
+	int64_t prev_t = 0, prev_k = -1, worst_lag = 0;
 	for (int i = 0; i < n; i++) {
 		int rc = cl_camera_next(cam, &f, 2000);
 		assert_int_equal(rc, 0);
@@ -267,12 +310,19 @@ static void test_stream_intact(void **state)
 		/* exposure time on CLOCK_MONOTONIC: in the past, and recent */
 		assert_true(f.t_ns <= now);
 		assert_true(now - f.t_ns < 500000000);
+		/* the camera-clock mapping is late by at most the shortest fill + transport delay seen */
+		int64_t lag = f.t_ns - atomic_load(&p.fill_ns[k % NFILL]);
+		if (i >= 20 && lag > worst_lag)
+			worst_lag = lag;
+		if (i >= 20 && (lag < -1000000 || lag > 30000000))
+			fail_msg("frame %d: mapped timestamp %.3f ms off the time it was drawn", i, lag * 1e-6);
 		prev_id = f.frame_id;
 		prev_t = f.t_ns;
 		prev_k = k;
 		cl_camera_release(cam, &f);
 	}
 	assert_true(prev_id > 65535 || first_id + n - 1 <= 65535); /* unwrapped, not folded back */
+	printf("timestamp = camera: latest %.3f ms after the instant the frame was drawn\n", worst_lag * 1e-6);
 	cl_camera_stats st;
 	cl_camera_stats_get(cam, &st);
 	assert_int_equal(st.complete, (uint64_t)n);
@@ -292,10 +342,39 @@ static void test_stream_intact(void **state)
 	held_fake = NULL;
 }
 
+/* A camera on the host's real-time clock (the fake camera stamps with it; a PTP-synchronised camera does too):
+ * the timestamp is exact, not a delay estimate. */
+static void test_timestamp_realtime(void **state)
+{
+	(void)state;
+	static struct pattern p;
+	ArvGvFakeCamera *fc = fake_start(&p);
+	cl_camera *cam = NULL;
+	assert_int_equal(open_cam(&cam, "id = \"127.0.0.1\"; fps = 50.0; timestamp = \"realtime\";"), 0);
+	assert_int_equal(cl_camera_start(cam), 0);
+	double worst = 0;
+	for (int i = 0; i < 10; i++) {
+		cl_frame f;
+		assert_int_equal(cl_camera_next(cam, &f, 2000), 0);
+		int64_t k = check_frame(&f);
+		assert_true(k >= 0);
+		double err = (double)(atomic_load(&p.fill_ns[k % NFILL]) - f.t_ns) * 1e-6;
+		if (fabs(err) > worst)
+			worst = fabs(err);
+		assert_true(err > -0.01 && err < 1.0); /* stamped just before it was drawn */
+		cl_camera_release(cam, &f);
+	}
+	printf("timestamp = realtime: worst %.3f ms from the instant the frame was drawn\n", worst);
+	cl_camera_close(cam);
+	held_cam = NULL;
+	g_object_unref(fc);
+	held_fake = NULL;
+}
+
 static void test_software_trigger(void **state)
 {
 	(void)state;
-	struct pattern p;
+	static struct pattern p;
 	ArvGvFakeCamera *fc = fake_start(&p);
 	cl_camera *cam = NULL;
 	assert_int_equal(open_cam(&cam, "id = \"%s\"; trigger = \"software\"; buffers = 4;", "127.0.0.1"), 0);
@@ -322,7 +401,7 @@ static void test_software_trigger(void **state)
 static void test_mono16(void **state)
 {
 	(void)state;
-	struct pattern p;
+	static struct pattern p;
 	ArvGvFakeCamera *fc = fake_start(&p);
 	cl_camera *cam = NULL;
 	assert_int_equal(open_cam(&cam, "id = \"%s\"; pixel_format = \"Mono16\"; fps = 50.0;", "127.0.0.1"), 0);
@@ -383,7 +462,7 @@ static int check_pattern(const cl_frame *f)
 static void test_packet_loss(void **state)
 {
 	(void)state;
-	struct pattern p;
+	static struct pattern p;
 	ArvGvFakeCamera *fc = fake_start(&p);
 	g_object_set(fc, "gvsp-lost-ratio", 0.001, NULL); /* 1 packet in 1000: 1 frame of 235 packets in 5 */
 	cl_camera *cam = NULL;
@@ -526,14 +605,15 @@ static void test_program_packet_loss(void **state)
 int main(void)
 {
 	const struct CMUnitTest tests[] = {
-		cmocka_unit_test_teardown(test_config_errors, teardown),
-		cmocka_unit_test_teardown(test_not_found, teardown),
-		cmocka_unit_test_teardown(test_stream_intact, teardown),
-		cmocka_unit_test_teardown(test_software_trigger, teardown),
-		cmocka_unit_test_teardown(test_mono16, teardown),
-		cmocka_unit_test_teardown(test_packet_loss, teardown),
-		cmocka_unit_test_teardown(test_program_killed_and_reopened, teardown),
-		cmocka_unit_test_teardown(test_program_packet_loss, teardown),
+		cmocka_unit_test_setup_teardown(test_config_errors, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_not_found, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_stream_intact, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_timestamp_realtime, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_software_trigger, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_mono16, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_packet_loss, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_program_killed_and_reopened, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_program_packet_loss, setup, teardown),
 	};
 	return cmocka_run_group_tests(tests, group_setup, NULL);
 }

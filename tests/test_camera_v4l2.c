@@ -530,7 +530,7 @@ static void test_camclock(void **state)
 	/* realtime -> monotonic */
 	struct timespec r;
 	clock_gettime(CLOCK_REALTIME, &r);
-	int64_t m = cl_camera_realtime_to_mono_ns((int64_t)r.tv_sec * 1000000000 + r.tv_nsec);
+	int64_t m = cl_camera_clock_to_mono_ns(CLOCK_REALTIME, (int64_t)r.tv_sec * 1000000000 + r.tv_nsec);
 	assert_true(llabs(m - cl_camera_now_ns()) < 50000000);
 }
 

@@ -156,8 +156,9 @@ int64_t cl_camclock_map(cl_camclock *c, int64_t cam_ns, int64_t host_ns);
 
 /* Current CLOCK_MONOTONIC, ns. */
 int64_t cl_camera_now_ns(void);
-/* A CLOCK_REALTIME instant (ns since the epoch) carried to CLOCK_MONOTONIC with the clocks' current offset. */
-int64_t cl_camera_realtime_to_mono_ns(int64_t realtime_ns);
+/* An instant on another host clock (CLOCK_REALTIME, CLOCK_TAI; ns) carried to CLOCK_MONOTONIC with the two
+ * clocks' current offset. */
+int64_t cl_camera_clock_to_mono_ns(int clock_id, int64_t ns);
 
 /* Frame counter unwrapping: `bits` is the counter's width (16 for GigE Vision 1.x block ids, which skip 0 when
  * `skip_zero`; 32 for V4L2 sequence; 64 for none). Returns the 64-bit id and, in *gap, how many ids were
