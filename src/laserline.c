@@ -524,8 +524,10 @@ static void measure(const cl_laserline_params *P, const line1d *L, const blocks 
 									      : P->min_contrast);
 	int scan = b2 >= 0 && m2 >= need;
 	if (ok && !scan) {
-		/* a peak in the brightest block or a block next to it escapes the block summary: look at the
-		 * rows outside the stripe's own run, in block b1 and in a neighbour bright enough to hold one */
+		/* a peak in a block next to the brightest one escapes the block summary: look at the rows of
+		 * such a block when it is bright enough to hold one, and only at max_half_width or more from
+		 * the peak (closer peaks count as one with it) */
+		const int W = (int)P->max_half_width;
 		int a = b1 * B, b = b1 * B + B, mo = 0;
 		if (b1 > 0 && bmax(K, b1 - 1) >= need)
 			a -= B;
@@ -533,9 +535,9 @@ static void measure(const cl_laserline_params *P, const line1d *L, const blocks 
 			b += B;
 		if (b > L->n)
 			b = L->n;
-		for (int i = a; i < c.lo - 1; i++)
+		for (int i = a; i <= c.r - W; i++)
 			mo = px(L, i) > mo ? px(L, i) : mo;
-		for (int i = c.hi + 2; i < b; i++)
+		for (int i = c.r + W > a ? c.r + W : a; i < b; i++)
 			mo = px(L, i) > mo ? px(L, i) : mo;
 		scan = mo >= need;
 	}
