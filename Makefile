@@ -16,7 +16,7 @@ TEST_PKGS := cmocka
 # Debian packages the build and tests need; `make deps` installs the missing ones once.
 DEB_PKGS := build-essential pkg-config libopencv-dev libeigen3-dev libflann-dev liblz4-dev libaravis-dev \
             libusb-1.0-0-dev aravis-tools libmodbus-dev libcmocka-dev libsystemd-dev libconfig-dev \
-            libjansson-dev zlib1g-dev mbpoll
+            libjansson-dev zlib1g-dev mbpoll iproute2 util-linux
 # Only the comparison benchmarks need PCL (a large install), so only `make bench` asks for it.
 DEB_BENCH_PKGS := libpcl-dev
 
@@ -148,6 +148,11 @@ build-bench/bench/bench_match_pcl: build-bench/pcl/bench_match_pcl.o build-bench
 bench-pcl: bench-scenes
 	@$(BENCH_MAKE) build-bench/bench/bench_match_pcl
 	@echo "== build-bench/bench/bench_match_pcl"; CL_BUILD=build-bench OMP_WAIT_POLICY=passive build-bench/bench/bench_match_pcl
+# The PCL half of Fig. 6 (voxel x iterations, 12 runs): slow, so only on request; bench_match plots it when present.
+.PHONY: bench-pcl-sweep
+bench-pcl-sweep: bench-scenes
+	@$(BENCH_MAKE) build-bench/bench/bench_match_pcl
+	@CL_BUILD=build-bench OMP_WAIT_POLICY=passive build-bench/bench/bench_match_pcl --sweep
 
 run: deps
 	@$(MAKE) --no-print-directory all

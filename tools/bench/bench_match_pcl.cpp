@@ -17,7 +17,8 @@
 //
 // usage: bench_match_pcl [SCENES_DIR] [--voxel MM] [--ransac N] [--icp N] [--max-scenes N] [--sweep]
 //   prints `bench: pcl_<name> <value> <unit>` lines and writes SCENES_DIR/pcl_result.json; --sweep prints the
-//   Fig. 6 table (voxel 1, 2, 4 mm x RANSAC/ICP iteration counts) instead.
+//   Fig. 6 table (voxel 1, 2, 4 mm x RANSAC 1000/5000 x ICP 10/30, first 8 scenes) instead, and writes it to
+//   SCENES_DIR/pcl_sweep.txt for bench_match's plot (`make bench-pcl-sweep`: slow, not part of `make bench`).
 #include "clampless/error.h"
 #include "clampless/mesh.h"
 #include "clampless/pose.h"
@@ -45,6 +46,7 @@
 #include <algorithm>
 #include <chrono>
 #include <ctime>
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -738,8 +740,16 @@ int main(int argc, char **argv)
 	std::vector<Model> models;
 	if (sweep) {
 		// Fig. 6 of the paper, redone: accuracy and residual against time, voxel x iterations
-		printf("# PCL pipeline sweep: voxel_mm ransac_iter icp_iter time_median_ms trans_med_mm rot_med_deg "
-		       "rms_mean_mm recall_pct fp\n");
+		std::string sweep_path = dir + "/pcl_sweep.txt";
+		FILE *sf = fopen(sweep_path.c_str(), "w");
+		if (!sf) {
+			fprintf(stderr, "bench_match_pcl: %s: %s\n", sweep_path.c_str(), strerror(errno));
+			return 1;
+		}
+		const char *hdr = "# PCL pipeline sweep: voxel_mm ransac_iter icp_iter time_median_ms trans_med_mm rot_med_deg "
+				  "rms_mean_mm recall_pct fp\n";
+		fputs(hdr, stdout);
+		fputs(hdr, sf);
 		if (max_scenes > 8)
 			max_scenes = 8; // 12 runs of the pipeline: the first 8 scenes (1 to 8 parts)
 		for (double v : { 1.0, 2.0, 4.0 })
@@ -749,18 +759,22 @@ int main(int argc, char **argv)
 					q.voxel = v;
 					q.ransac_iterations = it;
 					q.icp_iterations = ic;
-					if (!load_all(q, models))
-						return 1;
 					Summary s;
-					if (run_all(dir, models, q, max_scenes, s, nullptr) < 0) {
+					if (!load_all(q, models) || run_all(dir, models, q, max_scenes, s, nullptr) < 0) {
 						fprintf(stderr, "bench_match_pcl: %s\n", cl_err_msg());
+						fclose(sf);
 						return 1;
 					}
-					printf("pcl %.0f %d %d %.1f %.4f %.4f %.4f %.1f %d\n", v, it, ic, quantile(s.time_ms, 0.5),
-					       quantile(s.terr, 0.5), quantile(s.rerr, 0.5), s.tp ? s.rms_sum / s.tp : NAN,
-					       s.truth ? 100.0 * s.tp / s.truth : 0.0, s.fp);
+					char row[256];
+					snprintf(row, sizeof row, "pcl %.0f %d %d %.1f %.4f %.4f %.4f %.1f %d\n", v, it, ic,
+						 quantile(s.time_ms, 0.5), quantile(s.terr, 0.5), quantile(s.rerr, 0.5),
+						 s.tp ? s.rms_sum / s.tp : NAN, s.truth ? 100.0 * s.tp / s.truth : 0.0, s.fp);
+					fputs(row, stdout);
+					fputs(row, sf);
 					fflush(stdout);
+					fflush(sf);
 				}
+		fclose(sf);
 		return 0;
 	}
 	if (!load_all(p, models))
