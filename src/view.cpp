@@ -122,6 +122,40 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 		/* the region */
 		double x0 = p.x_min, y0 = p.y_min, x1 = p.x_max, y1 = p.y_max;
 		bool auto_region = !(x0 || y0 || x1 || y1);
+		/* the pallet's level: the most common height within +-5 mm of z = 0 (most points of a scan are pallet),
+		 * when it holds a tenth of the points; a pallet measured a little off z = 0 is still the pallet */
+		double pallet_z = 0;
+		{
+			std::vector<size_t> bins(41, 0);
+			size_t total = 0;
+			for (size_t i = 0; i < cloud->n; i++) {
+				float z = cloud->xyz[3 * i + 2];
+				if (!std::isfinite(z))
+					continue;
+				total++;
+				int b = (int)std::lround(z / 0.25) + 20;
+				if (b >= 0 && b < 41)
+					bins[(size_t)b]++;
+			}
+			size_t best = 20;
+			for (size_t b = 0; b < bins.size(); b++)
+				if (bins[b] > bins[best])
+					best = b;
+			if (total && bins[best] * 10 >= total) {
+				/* refine: the mean of the points in the best bin and its neighbours */
+				double sum = 0;
+				size_t n = 0;
+				for (size_t i = 0; i < cloud->n; i++) {
+					float z = cloud->xyz[3 * i + 2];
+					if (std::isfinite(z) && std::fabs(z - ((double)best - 20) * 0.25) <= 0.375) {
+						sum += z;
+						n++;
+					}
+				}
+				pallet_z = n ? sum / (double)n : 0;
+			}
+		}
+		double pallet_top = pallet_z + p.pallet_eps_mm;
 		std::vector<float> zs;
 		zs.reserve(cloud->n);
 		double lo[2] = { INFINITY, INFINITY }, hi[2] = { -INFINITY, -INFINITY };
@@ -133,7 +167,7 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 				lo[k] = std::min(lo[k], (double)q[k]);
 				hi[k] = std::max(hi[k], (double)q[k]);
 			}
-			if (q[2] > p.pallet_eps_mm)
+			if (q[2] > pallet_top)
 				zs.push_back(q[2]);
 		}
 		for (size_t i = 0; i < n_parts; i++) {
@@ -171,7 +205,7 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 
 		double zmin = p.z_min, zmax = p.z_max;
 		if (!(zmax > zmin)) {
-			zmin = p.pallet_eps_mm;
+			zmin = pallet_top;
 			zmax = zmin + 1;
 			if (!zs.empty()) {
 				size_t k = std::min(zs.size() - 1, (size_t)((double)zs.size() * 0.995));
@@ -203,7 +237,7 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 			grown.copyTo(height, empty);
 		}
 		cv::Mat have = height > -INFINITY;
-		cv::Mat above = height > p.pallet_eps_mm;
+		cv::Mat above = height > pallet_top;
 
 		/* colours */
 		cv::Mat norm;
@@ -285,7 +319,7 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 
 		/* legend strip: colour scale and counts */
 		int strip = 28;
-		cv::Mat full(H + strip, std::max(W, 320), CV_8UC3, cv::Scalar(30, 30, 30));
+		cv::Mat full(H + strip, std::max(W, 420), CV_8UC3, cv::Scalar(30, 30, 30));
 		img.copyTo(full(cv::Rect(0, 0, W, H)));
 		int bar_w = std::min(160, full.cols / 3);
 		for (int u = 0; u < bar_w; u++) {
@@ -294,8 +328,8 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 			cv::line(full, cv::Point(4 + u, H + 6), cv::Point(4 + u, H + 20), cv::Scalar(c3.at<cv::Vec3b>(0, 0)));
 		}
 		char buf[200];
-		snprintf(buf, sizeof buf, "z %.1f..%.1f mm  %.2f mm/px  %zu parts  %d unknown", zmin, zmax, s, n_parts,
-			 unknown);
+		snprintf(buf, sizeof buf, "z %.1f..%.1f mm  pallet at %.2f mm  %.2f mm/px  %zu parts  %d unknown", zmin, zmax,
+			 pallet_z, s, n_parts, unknown);
 		cv::putText(full, buf, cv::Point(bar_w + 12, H + 19), cv::FONT_HERSHEY_SIMPLEX, 0.42, cv::Scalar(230, 230, 230),
 			    1, cv::LINE_AA);
 		int rc = to_image(full, out);
@@ -307,6 +341,7 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 			info->y_max = y1;
 			info->z_min = zmin;
 			info->z_max = zmax;
+			info->pallet_z = pallet_z;
 			info->map_height = (uint32_t)H;
 			info->unknown_marked = unknown;
 			info->points_drawn = drawn;

@@ -149,6 +149,19 @@ static void draws_top_view(void **state)
 	assert_true(near_colour(&img, &info, 60, 50, 2, 0, 140, 255)); /* orange: ambiguous */
 	cl_view_image_finish(&img);
 
+	/* the same scene measured 0.9 mm high (a pallet a little off z = 0): still the pallet, not a blob */
+	for (size_t i = 0; i < cloud.n; i++)
+		cloud.xyz[3 * i + 2] += 0.9f;
+	part.mesh = &box;
+	part.ambiguous = false;
+	part.T_P_M.t[2] += 0.9;
+	assert_int_equal(cl_view_top(&cloud, &part, 1, &p, &img, &info), 0);
+	assert_float_equal(info.pallet_z, 0.9, 0.01);
+	assert_int_equal(info.unknown_marked, 1);
+	pal = px(&img, &info, 20, 130);
+	assert_int_equal(pal[0], 60);
+	cl_view_image_finish(&img);
+
 	/* a huge region is scaled down to max_side */
 	p.x_min = -5000;
 	p.x_max = 5000;

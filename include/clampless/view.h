@@ -3,12 +3,13 @@
  * from files as well as from the daemon's last scan.
  *
  * Top view: x to the right, y up, in the pallet frame P (mm). Each pixel shows the highest point that falls in
- * it, coloured by height (turbo colour map, low = blue, high = red); pallet points (z <= pallet_eps_mm) are
- * dark grey, pixels without points black; gaps between sweep profiles narrower than fill_mm are filled from
- * their neighbours. Each detected part's model silhouette is outlined at its pose (green: confident, yellow:
- * confidence below 0.5, orange: ambiguous, i.e. not picked) with its name and confidence and its model x/y axes;
- * blobs above the pallet that no outline covers (rejected or unknown clusters) get a red box and "?". A strip
- * at the bottom gives the colour scale and the counts. */
+ * it, coloured by height (turbo colour map, low = blue, high = red); pallet points are dark grey, pixels without
+ * points black. The pallet's level is the most common height within 5 mm of z = 0 (so a pallet measured a
+ * little off z = 0 is still the pallet); "above the pallet" is above that level + pallet_eps_mm. Gaps between
+ * sweep profiles narrower than fill_mm are filled from their neighbours. Each detected part's model silhouette
+ * is outlined at its pose (green: confident, yellow: confidence below 0.5, orange: ambiguous, i.e. not picked)
+ * with its name and confidence and its model x/y axes; blobs above the pallet that no outline covers (rejected
+ * or unknown clusters) get a red box and "?". A strip at the bottom gives the colour scale and the counts. */
 #ifndef CLAMPLESS_VIEW_H
 #define CLAMPLESS_VIEW_H
 
@@ -61,6 +62,7 @@ void cl_view_params_default(cl_view_params *p);
  * x = x_min + (u + 0.5) * mm_per_px, y = y_max - (v + 0.5) * mm_per_px. */
 typedef struct cl_view_info {
 	double mm_per_px, x_min, y_max, z_min, z_max;
+	double pallet_z;       /* the pallet's measured level, mm (0 when it could not be told) */
 	uint32_t map_height;   /* rows of the map; the legend strip follows */
 	int unknown_marked;    /* uncovered blobs marked */
 	size_t points_drawn;

@@ -43,6 +43,7 @@ struct ctl {
 	int64_t frame_t_ns;
 	bool have_frame;
 	uint64_t n_frames; /* frames copied so far */
+	uint32_t kept_found; /* columns with a line in the kept frame */
 	int64_t armed_ns;
 	struct frame_wait waiters[FRAME_WAITERS];
 	int n_waiters;
@@ -161,7 +162,12 @@ static void take_snapshot(struct ctl *c)
 	if (atomic_load(&a->snap_request) || !atomic_load(&a->snap_ready))
 		return;
 	uint32_t w = a->snap_width, h = a->snap_height, n = a->snap_profile.n;
-	if ((size_t)w * h <= (size_t)c->d->camera_model.width * c->d->camera_model.height) {
+	/* the laser runs off the parts at a sweep's end: as "the last frame" keep the last one with a line, unless
+	 * someone waits for the next frame whatever it shows, or the kept one is from an earlier sweep */
+	bool lineless = cl_profile_count(&a->snap_profile) == 0;
+	bool keep_old = lineless && c->have_frame && c->kept_found > 0 && c->n_waiters == 0 &&
+			a->snap_profile.t_ns - c->frame_t_ns < 5000000000LL;
+	if (!keep_old && (size_t)w * h <= (size_t)c->d->camera_model.width * c->d->camera_model.height) {
 		memcpy(c->pixels, a->snap_pixels, (size_t)w * h);
 		c->width = w;
 		c->height = h;
@@ -179,6 +185,7 @@ static void take_snapshot(struct ctl *c)
 		c->frame_id = a->snap_profile.frame_id;
 		c->frame_t_ns = a->snap_profile.t_ns;
 		c->have_frame = true;
+		c->kept_found = lineless ? 0 : cl_profile_count(&a->snap_profile);
 		c->n_frames++;
 	}
 	atomic_store(&a->snap_ready, false);
@@ -671,8 +678,26 @@ static int handle(cl_ctl_server *s, uint64_t conn, const cl_ctl_peer *peer, cons
 	if (!strcmp(cmd, "reset")) {
 		if (cl_ctl_args_check(req, none) < 0)
 			return bad_args(c, conn, req);
+		if (d->manual && d->st_valid && d->st.state == CL_STATE_FAULT && d->state != ST_ALARM) {
+			/* an operator at the cell clears a robot fault (once the e-stop is released) */
+			if (d->st.estop)
+				return cl_ctl_send_error(s, conn, req->id, CL_CTL_ERR_BUSY,
+							 "the e-stop is active: release it first"),
+				       0;
+			cl_notice("ctl: robot reset (fault %s) by pid %d uid %u", cl_cellmap_fault_name(d->st.fault),
+				  (int)peer->pid, (unsigned)peer->uid);
+			journal(d, "robot_reset", peer, json_pack("{s:s}", "fault", cl_cellmap_fault_name(d->st.fault)));
+			struct cl_cell_cmd cmd = { .code = CL_CMD_RESET };
+			uint16_t seq;
+			if (cl_cell_io_send(d->io, &cmd, &seq) < 0)
+				return cl_ctl_send_error(s, conn, req->id, CL_CTL_ERR_FAILED, "robot reset: %s", cl_err_msg()), 0;
+			return cl_ctl_send_ok(s, conn, req->id, json_pack("{s:s, s:i}", "robot_reset", "sent", "seq", seq), NULL,
+					      0),
+			       0;
+		}
 		if (d->state != ST_ALARM)
-			return cl_ctl_send_error(s, conn, req->id, CL_CTL_ERR_BUSY, "not in alarm (cycle state %s)",
+			return cl_ctl_send_error(s, conn, req->id, CL_CTL_ERR_BUSY,
+						 "not in alarm (cycle state %s) and, in manual mode, no robot fault to reset",
 						 cycle_state_name(d->state)),
 			       0;
 		cl_notice("ctl: alarm reset requested by pid %d uid %u: %s", (int)peer->pid, (unsigned)peer->uid, d->alarm_why);
@@ -730,12 +755,14 @@ int ctl_open(struct daemon *d)
 	p.commands = commands;
 	const char *group = NULL;
 	long long max_clients, stall_ms, max_out_mb;
+	static const char *const known[] = { "max_clients", "stall_ms", "max_output_mb", NULL };
 	int rc;
 	if ((rc = cl_config_string(d->cfg, "daemon.ctl_socket", CL_CTL_DEFAULT_SOCKET, &p.path)) < 0 ||
 	    (rc = cl_config_string(d->cfg, "daemon.ctl_group", NULL, &group)) < 0 ||
-	    (rc = cl_config_int(d->cfg, "daemon.ctl_max_clients", 16, 1, 1024, &max_clients)) < 0 ||
-	    (rc = cl_config_int(d->cfg, "daemon.ctl_stall_ms", 10000, 100, 600000, &stall_ms)) < 0 ||
-	    (rc = cl_config_int(d->cfg, "daemon.ctl_max_output_mb", 64, 1, 4096, &max_out_mb)) < 0)
+	    (cl_config_has(d->cfg, "ctl") && (rc = cl_config_check_keys(d->cfg, "ctl", known)) < 0) ||
+	    (rc = cl_config_int(d->cfg, "ctl.max_clients", 16, 1, 1024, &max_clients)) < 0 ||
+	    (rc = cl_config_int(d->cfg, "ctl.stall_ms", 10000, 100, 600000, &stall_ms)) < 0 ||
+	    (rc = cl_config_int(d->cfg, "ctl.max_output_mb", 64, 1, 4096, &max_out_mb)) < 0)
 		goto err;
 	p.group = group;
 	p.max_clients = (size_t)max_clients;

@@ -17,7 +17,8 @@ static void usage_mode(FILE *f)
 static void usage_reset(FILE *f)
 {
 	fprintf(f, "usage: clamplessctl reset [--socket PATH]\n"
-		   "  acknowledge the daemon's alarm once its cause is cleared: the cycle leaves ALARM\n" DC_OPTS_HELP
+		   "  acknowledge the daemon's alarm once its cause is cleared: the cycle leaves ALARM. In manual mode,\n"
+		   "  outside an alarm: reset a robot fault (after the e-stop is released)\n" DC_OPTS_HELP
 		   "exit status: 0 ok, 1 failure (also: not in alarm), 2 usage, 3 daemon not reachable\n");
 }
 
@@ -85,7 +86,10 @@ int cmd_reset(int argc, char **argv)
 	rc = dc_request(&o, "reset", "reset", NULL, &r, NULL, NULL);
 	if (rc != EXIT_OK)
 		return rc;
-	printf("alarm reset: %s\n", json_string_value(json_object_get(r, "alarm")));
+	if (json_object_get(r, "robot_reset"))
+		printf("robot reset sent (seq %lld)\n", (long long)json_integer_value(json_object_get(r, "seq")));
+	else
+		printf("alarm reset: %s\n", json_string_value(json_object_get(r, "alarm")));
 	json_decref(r);
 	return EXIT_OK;
 }
