@@ -1,4 +1,5 @@
 /* clamplessd: the cell controller daemon. See docs/daemon.md. */
+#include "ctl.h"
 #include "daemon.h"
 
 #include "clampless/calib.h"
@@ -111,7 +112,8 @@ static int load_settings(struct daemon *d)
 {
 	static const char *const known[] = { "recipe", "journal", "cycles", "poll_ms", "settle_ms", "vacuum_timeout_ms",
 					      "motion_timeout_ms", "move_speed_mm_s", "approach_speed_mm_s", "ring_slots",
-					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", NULL };
+					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", "ctl_socket",
+					      "ctl_group", NULL };
 	int rc;
 	if ((rc = cl_config_check_keys(d->cfg, "daemon", known)) < 0)
 		return rc;
@@ -183,7 +185,8 @@ static int load_camera_model(struct daemon *d)
 	char path[512];
 	if ((rc = cl_config_resolve_path(d->cfg, rel, path, sizeof path)) < 0)
 		return rc;
-	return cl_calib_load(path, &d->camera_model, 0);
+	rc = cl_calib_load(path, &d->camera_model, 0); /* > 0: what it read; only an error matters */
+	return rc < 0 ? rc : 0;
 }
 
 /* ---- the loop's callbacks ---- */
@@ -377,6 +380,10 @@ int main(int argc, char **argv)
 	}
 
 	cycle_init(d, &js);
+	if ((rc = ctl_open(d)) < 0) {
+		cl_err("control socket: %s", cl_err_msg());
+		return 1;
+	}
 	long long poll_ms = 0;
 	cl_config_int(d->cfg, "daemon.poll_ms", 0, 0, 1000, &poll_ms);
 	if (poll_ms == 0)
@@ -404,6 +411,7 @@ int main(int argc, char **argv)
 	cl_cell_io_set_output(d->io, CL_OUT_CONVEYOR, false);
 	if (!d->holding)
 		cl_cell_io_set_output(d->io, CL_OUT_VACUUM, false);
+	ctl_close(d);
 	acq_stop(&d->acq);
 	cl_camera_close(d->acq.cam);
 	cl_cell_io_close(d->io);
