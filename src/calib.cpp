@@ -261,6 +261,11 @@ int cl_calib_save(const char *path, const cl_camera_model *m, int with_pose, dou
 	int rc = cl_camera_model_check(m, path);
 	if (rc < 0)
 		return rc;
+	/* our own check first: OpenCV would print its own complaint to stderr */
+	FILE *f = std::fopen(path, "w");
+	if (!f)
+		return cl_errorf(-errno, "%s: cannot open for writing: %s", path, std::strerror(errno));
+	std::fclose(f);
 	try {
 		cv::FileStorage fs(path, cv::FileStorage::WRITE);
 		if (!fs.isOpened())

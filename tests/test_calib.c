@@ -150,6 +150,15 @@ static void model_file_errors(void **state)
 	cl_camera_model mm;
 	assert_true(cl_calib_load("/nonexistent/cam.yml", &mm, 1) < 0);
 	assert_non_null(strstr(cl_err_msg(), "/nonexistent/cam.yml"));
+	/* writing where one cannot, and image files that do not load: errors naming the file */
+	cl_camera_model d;
+	cl_camera_model_default_cell(&d);
+	assert_true(cl_calib_save("/nonexistent/dir/cam.yml", &d, 1, -1) < 0);
+	assert_non_null(strstr(cl_err_msg(), "/nonexistent/dir/cam.yml"));
+	cl_calib_board b9 = { 9, 6, 20 };
+	const char *files[3] = { "/nonexistent/a.png", "/nonexistent/b.png", "/nonexistent/c.png" };
+	assert_true(cl_calib_camera_files(files, 3, &b9, 0, &d, NULL, NULL) < 0);
+	assert_non_null(strstr(cl_err_msg(), "/nonexistent/a.png"));
 	/* boards */
 	cl_calib_board b;
 	assert_int_equal(cl_calib_board_parse("9x6", 20, &b), 0);
