@@ -31,6 +31,7 @@
 #include <string.h>
 #include <sys/file.h>
 #include <sys/socket.h>
+#include <sys/stat.h>
 #include <sys/un.h>
 #include <sys/wait.h>
 #include <time.h>
@@ -569,6 +570,48 @@ static void faults(void **state)
 	close(fd);
 }
 
+/* ---- the conveyor ---- */
+
+static void conveyor_cycle(void **state)
+{
+	(void)state;
+	assert_true(input(CL_DI_PALLET_IN_POS));
+	struct stat st0;
+	assert_int_equal(stat(T.truth, &st0), 0);
+	char before[4096];
+	FILE *f = fopen(T.truth, "r");
+	size_t n0 = fread(before, 1, sizeof before - 1, f);
+	fclose(f);
+	before[n0] = 0;
+	/* release + run: gone after sim.conveyor.leave_s (1 s) */
+	coil(CL_COIL_PALLET_RELEASE, 1);
+	coil(CL_COIL_CONVEYOR, 1);
+	sleep_ms(500);
+	assert_true(input(CL_DI_PALLET_IN_POS));
+	double t0 = now_s();
+	while (input(CL_DI_PALLET_IN_POS) && now_s() - t0 < 3)
+		sleep_ms(20);
+	assert_false(input(CL_DI_PALLET_IN_POS));
+	/* release off, still running: the next pallet after sim.conveyor.transfer_s (2 s), with a new truth */
+	coil(CL_COIL_PALLET_RELEASE, 0);
+	t0 = now_s();
+	while (!input(CL_DI_PALLET_IN_POS) && now_s() - t0 < 5)
+		sleep_ms(20);
+	assert_true(input(CL_DI_PALLET_IN_POS));
+	assert_true(now_s() - t0 > 1.5);
+	coil(CL_COIL_CONVEYOR, 0);
+	char after[4096];
+	f = fopen(T.truth, "r");
+	size_t n1 = fread(after, 1, sizeof after - 1, f);
+	fclose(f);
+	after[n1] = 0;
+	assert_true(n1 > 100);
+	assert_string_not_equal(before, after);
+	/* the new truth reads back: six parts of the recipe's models */
+	cl_scene_clear_parts(T.scene);
+	assert_int_equal(cl_scene_read_json(T.scene, T.truth), 6);
+}
+
 /* ---- the camera ---- */
 
 static int next_frame(cl_camera *cam, cl_frame *f, int timeout_ms)
@@ -651,9 +694,62 @@ static void camera_frames(void **state)
 		}
 		assert_int_equal(n, 0);
 	}
+	/* packet loss switched on: the driver recovers (resends) or drops frames, never hands out a torn one */
+	ctl("packet_loss 0.02", reply, sizeof reply);
+	cl_camera_stats before, after;
+	cl_camera_stats_get(cam, &before);
+	for (int k = 0; k < 8; k++) {
+		int r = next_frame(cam, &f, 2000);
+		if (r == 0)
+			cl_camera_release(cam, &f);
+	}
+	cl_camera_stats_get(cam, &after);
+	print_message("2%% packet loss: %llu complete, %llu resent packets, %llu incomplete\n",
+		      (unsigned long long)(after.complete - before.complete),
+		      (unsigned long long)(after.resent - before.resent),
+		      (unsigned long long)(after.incomplete - before.incomplete));
+	assert_true(after.resent + after.incomplete + after.lost > before.resent + before.incomplete + before.lost);
+	ctl("packet_loss 0", reply, sizeof reply);
+
+	/* the camera stopping half-way through a sweep's pass (the fault switch armed) */
+	cl_tf a = T_W_T, b = T_W_T;
+	b.t[0] += 200;
+	ctl("camera_stop mid_sweep", reply, sizeof reply);
+	coil(CL_COIL_LASER, 1);
+	assert_int_equal(send_cmd(CL_CMD_SWEEP, 400, &a, &b), CL_RESULT_ACCEPTED);
+	uint16_t sweep = T.seq;
+	double t_sweep = now_s();
+	int r = 0, during = 0;
+	double t_last = t_sweep;
+	while (r == 0 && now_s() - t_sweep < 3) {
+		r = next_frame(cam, &f, 1000);
+		if (r == 0) {
+			during++;
+			t_last = now_s();
+			cl_camera_release(cam, &f);
+		}
+	}
+	print_message("mid-sweep stop: %d frames, the last %.2f s into the sweep, then %s\n", during,
+		      t_last - t_sweep, cl_strerror(r));
+	assert_true(r == -CL_EIO || r == -CL_ETIMEOUT);
+	/* the pass takes 0.5 s and the camera goes at its middle: frames for a while, none after 0.5 s */
+	assert_true(during >= 3);
+	assert_true(t_last - t_sweep > 0.1 && t_last - t_sweep < 0.5);
+	wait_done(sweep, 5);
+	coil(CL_COIL_LASER, 0);
+	ctl("camera_start", reply, sizeof reply);
+	cl_camera_stop(cam);
+	r = -1;
+	for (int k = 0; k < 20 && r < 0; k++) {
+		r = cl_camera_start(cam);
+		if (r < 0)
+			sleep_ms(250);
+	}
+	assert_int_equal(r, 0);
+
 	/* the camera stopped by the fault switch: no more frames; started again, the backend reopens it */
 	ctl("camera_stop now", reply, sizeof reply);
-	int r = 0;
+	r = 0;
 	for (int k = 0; k < 5 && r == 0; k++) {
 		r = next_frame(cam, &f, 1000);
 		if (r == 0)
@@ -693,6 +789,7 @@ static void report_at_exit(void **state)
 	json_t *root = json_load_file(T.report, 0, &e);
 	if (!root)
 		fail_msg("%s:%d: %s", T.report, e.line, e.text);
+	assert_int_equal(json_integer_value(json_object_get(root, "pallets")), 2); /* the conveyor brought one */
 	json_t *sum = json_object_get(root, "summary");
 	assert_int_equal(json_integer_value(json_object_get(sum, "picked")), 2);
 	assert_int_equal(json_integer_value(json_object_get(sum, "placed")), 1);
@@ -743,6 +840,7 @@ int main(void)
 		cmocka_unit_test(pick_and_place),
 		cmocka_unit_test(faults),
 		cmocka_unit_test(camera_frames),
+		cmocka_unit_test(conveyor_cycle),
 		cmocka_unit_test(report_at_exit),
 	};
 	return cmocka_run_group_tests(tests, group_setup, group_teardown);

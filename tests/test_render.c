@@ -276,6 +276,94 @@ static void round_trip_sweep_onto_true_surfaces(void **state)
 	fixture_free(f);
 }
 
+/* The optional effects: speckle varies the line's brightness along it; a specular reflection off the pallet lands
+ * on a box wall facing it and shows there, nowhere else. */
+static void speckle_and_reflections(void **state)
+{
+	(void)state;
+	cl_camera_model cam;
+	cl_camera_model_default_cell(&cam);
+	cl_scene *s;
+	assert_int_equal(cl_scene_create(pallet, &s), 0);
+	cl_mesh b = box(0, 0, 0, 40, 40, 40);
+	assert_int_equal(cl_scene_add_model(s, "box", &b), 0);
+	cl_tf T_P_M = cl_tf_identity();
+	T_P_M.t[0] = 200;
+	T_P_M.t[1] = 110;
+	assert_int_equal(cl_scene_add_part(s, 0, &T_P_M), 0);
+	cl_render_params p;
+	cl_render_params_default(&p);
+	cl_render_params_noiseless(&p);
+	cl_renderer *plain, *spk, *refl;
+	assert_int_equal(cl_renderer_create(&cam, &p, &plain), 0);
+	p.speckle = 0.3;
+	assert_int_equal(cl_renderer_create(&cam, &p, &spk), 0);
+	p.speckle = 0;
+	p.reflection = 0.5;
+	assert_int_equal(cl_renderer_create(&cam, &p, &refl), 0);
+	assert_int_equal(cl_renderer_set_scene(plain, s), 0);
+	assert_int_equal(cl_renderer_set_scene(spk, s), 0);
+	assert_int_equal(cl_renderer_set_scene(refl, s), 0);
+	uint8_t *a = malloc(W * H), *c = malloc(W * H);
+	cl_profile prof;
+	assert_int_equal(cl_profile_init(&prof, H), 0);
+	cl_laserline_params lp = cl_laserline_params_default();
+	lp.along_rows = 1;
+	cl_tf T = laser_at(flange_for_line(185)); /* 15 mm before the box's wall facing the laser */
+	double rel_sd[2];
+	cl_renderer *rs[2] = { plain, spk };
+	for (int k = 0; k < 2; k++) {
+		assert_int_equal(cl_renderer_render(rs[k], &T, 1, a, W, NULL), 0);
+		assert_true(cl_laserline_extract(&lp, a, W, H, W, &prof) > 1000);
+		double sum = 0, sum2 = 0;
+		int n = 0;
+		for (int v = row_of_y(&cam, 240); v < row_of_y(&cam, 170); v++) { /* pallet rows clear of the box */
+			if (!(prof.pts[v].flags & CL_LINE_FOUND))
+				continue; /* a deep speckle minimum */
+			sum += prof.pts[v].peak;
+			sum2 += prof.pts[v].peak * prof.pts[v].peak;
+			n++;
+		}
+		double mean = sum / n;
+		rel_sd[k] = sqrt(sum2 / n - mean * mean) / mean;
+	}
+	print_message("line brightness along the line: %.3f relative sd plain, %.3f with speckle 0.3\n", rel_sd[0],
+		      rel_sd[1]);
+	assert_true(rel_sd[0] < 0.06); /* the pixel phase and the 1/r fall-off */
+	assert_true(rel_sd[1] > 0.15);
+	cl_render_stats st;
+	assert_int_equal(cl_renderer_render(plain, &T, 1, a, W, NULL), 0);
+	assert_int_equal(cl_renderer_render(refl, &T, 1, c, W, &st), 0);
+	assert_true(st.reflections > 20);
+	/* the extra light is on the box's wall (x = 200, z 0..40, y 110..150), nowhere else */
+	double wall_lo[3] = { 200, 110, 0 }, wall_hi[3] = { 200, 150, 40 }, uv_lo[2], uv_hi[2];
+	cl_camera_project(&cam, wall_lo, uv_lo);
+	cl_camera_project(&cam, wall_hi, uv_hi);
+	int extra_on_wall = 0, extra_elsewhere = 0;
+	for (int v = 0; v < H; v++)
+		for (int u = 0; u < W; u++) {
+			if (c[(size_t)v * W + u] <= a[(size_t)v * W + u] + 2)
+				continue;
+			int on = u >= fmin(uv_lo[0], uv_hi[0]) - 4 && u <= fmax(uv_lo[0], uv_hi[0]) + 4 &&
+				 v >= fmin(uv_lo[1], uv_hi[1]) - 4 && v <= fmax(uv_lo[1], uv_hi[1]) + 4;
+			extra_on_wall += on;
+			extra_elsewhere += !on;
+		}
+	print_message("reflection: %u spots, %d brighter pixels on the wall, %d elsewhere\n", st.reflections,
+		      extra_on_wall, extra_elsewhere);
+	assert_true(extra_on_wall > 20);
+	assert_int_equal(extra_elsewhere, 0);
+	cl_profile_finish(&prof);
+	free(a);
+	free(c);
+	free(b.vertices);
+	free(b.triangles);
+	cl_renderer_destroy(plain);
+	cl_renderer_destroy(spk);
+	cl_renderer_destroy(refl);
+	cl_scene_destroy(s);
+}
+
 static void determinism_noise_and_bad_input(void **state)
 {
 	(void)state;
@@ -319,6 +407,7 @@ int main(void)
 		cmocka_unit_test(stripe_on_flat_pallet_lands_on_the_camera_model),
 		cmocka_unit_test(shadow_and_occlusion_on_a_box),
 		cmocka_unit_test(round_trip_sweep_onto_true_surfaces),
+		cmocka_unit_test(speckle_and_reflections),
 		cmocka_unit_test(determinism_noise_and_bad_input),
 	};
 	return cmocka_run_group_tests(tests, NULL, NULL);
