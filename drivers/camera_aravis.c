@@ -71,7 +71,7 @@ struct cam_aravis {
 	size_t payload;
 	cl_camclock clock;
 	cl_frame_counter counter;
-	unsigned id_bits; /* 16 (GigE Vision 1.x block ids) or 64 (extended ids) */
+	unsigned id_bits; /* 16 (GigE Vision 1.x block ids) or 64 (extended ids, USB3 Vision) */
 	guint64 resent_base; /* resent packets of earlier streams */
 	_Atomic uint64_t complete, incomplete, lost_frames, resent, timeouts, reopened;
 };
@@ -433,8 +433,8 @@ static int aravis_start(cl_camera *cam)
 		a->n_slots = i + 1;
 	}
 	memset(&a->counter, 0, sizeof a->counter);
-	a->id_bits = 16;
-	if (arv_camera_is_feature_available(a->cam, "GevGVSPExtendedIDMode", NULL)) {
+	a->id_bits = arv_camera_is_gv_device(a->cam) ? 16 : 64; /* USB3 Vision block ids are 64-bit */
+	if (a->id_bits == 16 && arv_camera_is_feature_available(a->cam, "GevGVSPExtendedIDMode", NULL)) {
 		const char *mode = arv_camera_get_string(a->cam, "GevGVSPExtendedIDMode", NULL);
 		if (mode && strcmp(mode, "On") == 0)
 			a->id_bits = 64;
