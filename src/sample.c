@@ -348,6 +348,10 @@ static int check_params(const cl_scan_params *p)
 		return cl_errorf(-CL_EINVAL, "scan: n_holes %d must be in [0, 10000]", p->n_holes);
 	if (!(p->hole_radius_mm >= 0) || !isfinite(p->hole_radius_mm))
 		return cl_errorf(-CL_EINVAL, "scan: hole_radius_mm %g must be >= 0", p->hole_radius_mm);
+	double ll = sqrt(p->laser_dir[0] * p->laser_dir[0] + p->laser_dir[1] * p->laser_dir[1] +
+			 p->laser_dir[2] * p->laser_dir[2]);
+	if (!isfinite(ll) || (ll != 0 && fabs(ll - 1) > 1e-3))
+		return cl_errorf(-CL_EINVAL, "scan: laser_dir must be a unit vector or zero (length %g)", ll);
 	if (!(p->outlier_fraction >= 0 && p->outlier_fraction < 1))
 		return cl_errorf(-CL_EINVAL, "scan: outlier_fraction %g must be in [0, 1)", p->outlier_fraction);
 	if (p->pallet && !(p->pallet_size[0] > 0 && p->pallet_size[1] > 0 && isfinite(p->pallet_size[0]) &&
@@ -355,6 +359,16 @@ static int check_params(const cl_scan_params *p)
 		return cl_errorf(-CL_EINVAL, "scan: pallet_size %g x %g must be positive", p->pallet_size[0],
 				 p->pallet_size[1]);
 	return 0;
+}
+
+/* Lit by a parallel light from direction l (unit): facing it within the limit, nothing in the way (rays to
+ * 10 m). */
+static bool lit(const cl_bvh *bvh, const double l[3], const float p[3], const float n[3], double cos_max)
+{
+	if (l[0] * n[0] + l[1] * n[1] + l[2] * n[2] < cos_max)
+		return false;
+	double o[3] = { p[0], p[1], p[2] };
+	return !cl_bvh_any(bvh, o, l, 0.01, 1e4);
 }
 
 /* Seen from the camera: facing it within the incidence limit, and nothing in between. */
@@ -440,6 +454,7 @@ int cl_scan_synth(const cl_scan_part *parts, size_t n_parts, const cl_scan_param
 	cl_rng rng;
 	cl_rng_seed(&rng, p->seed);
 	double cos_max = cos(p->max_incidence_deg * M_PI / 180.0);
+	bool laser = p->laser_dir[0] != 0 || p->laser_dir[1] != 0 || p->laser_dir[2] != 0;
 	double dens = 1.0 / (p->spacing_mm * p->spacing_mm);
 	for (size_t i = 0; i < n_parts; i++) {
 		const cl_mesh *m = parts[i].mesh;
@@ -457,7 +472,8 @@ int cl_scan_synth(const cl_scan_part *parts, size_t n_parts, const cl_scan_param
 		cl_cloud_transform(&tmp, &parts[i].T_P_M);
 		out->n_sampled[i] = tmp.n;
 		for (size_t j = 0; j < tmp.n; j++)
-			if (visible(bvh, p->camera, &tmp.xyz[3 * j], &tmp.normals[3 * j], cos_max)) {
+			if (visible(bvh, p->camera, &tmp.xyz[3 * j], &tmp.normals[3 * j], cos_max) &&
+			    (!laser || lit(bvh, p->laser_dir, &tmp.xyz[3 * j], &tmp.normals[3 * j], cos_max))) {
 				if ((rc = push_labelled(out, &label_cap, &tmp.xyz[3 * j], &tmp.normals[3 * j], (int32_t)i)) < 0)
 					goto fail;
 				out->n_visible[i]++;
@@ -470,7 +486,7 @@ int cl_scan_synth(const cl_scan_part *parts, size_t n_parts, const cl_scan_param
 		for (size_t j = 0; j < n; j++) {
 			float q[3] = { (float)(cl_rng_uniform(&rng) * p->pallet_size[0]),
 				       (float)(cl_rng_uniform(&rng) * p->pallet_size[1]), 0.0f };
-			if (visible(bvh, p->camera, q, up, cos_max) &&
+			if (visible(bvh, p->camera, q, up, cos_max) && (!laser || lit(bvh, p->laser_dir, q, up, cos_max)) &&
 			    (rc = push_labelled(out, &label_cap, q, up, CL_SCAN_PALLET)) < 0)
 				goto fail;
 		}

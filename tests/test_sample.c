@@ -238,6 +238,56 @@ static void scan_occlusion(void **state)
 	cl_mesh_finish(&slab);
 }
 
+static void scan_laser_shadow(void **state)
+{
+	(void)state;
+	/* a 40 mm tall box lit from 30 deg off vertical towards -x: its shadow on the pallet reaches 40 tan 30 =
+	 * 23.1 mm past its +x face, and nothing of the pallet in it is measured; the lit side is */
+	cl_mesh box;
+	make_box(&box, 20, 20, 40);
+	double t[3] = { 40, 40, 0 };
+	cl_scan_part part = { &box, cl_tf_from_rpy(0, 0, 0, t) };
+	cl_scan_params p;
+	scan_params(&p);
+	p.laser_dir[0] = -0.5;
+	p.laser_dir[2] = sqrt(0.75);
+	cl_scan s;
+	assert_int_equal(cl_scan_synth(&part, 1, &p, &s), 0);
+	size_t behind = 0, front = 0, top = 0;
+	for (size_t i = 0; i < s.cloud.n; i++) {
+		const float *q = &s.cloud.xyz[3 * i];
+		if (s.label[i] == 0) {
+			assert_near(q[2], 40, 1e-4);
+			top++;
+		} else if (q[1] > 41 && q[1] < 59) {
+			if (q[0] > 60.5 && q[0] < 82.5)
+				behind++;
+			if (q[0] > 17.5 && q[0] < 39.5)
+				front++;
+		}
+	}
+	assert_int_equal(behind, 0);
+	assert_true(front > 300); /* 22 x 18 mm at 1 point per mm^2 */
+	assert_true(top > 300);
+	cl_scan_finish(&s);
+	/* without the laser test the shadow is measured */
+	p.laser_dir[0] = p.laser_dir[2] = 0;
+	assert_int_equal(cl_scan_synth(&part, 1, &p, &s), 0);
+	behind = 0;
+	for (size_t i = 0; i < s.cloud.n; i++) {
+		const float *q = &s.cloud.xyz[3 * i];
+		if (s.label[i] < 0 && q[1] > 41 && q[1] < 59 && q[0] > 60.5 && q[0] < 82.5)
+			behind++;
+	}
+	assert_true(behind > 300);
+	cl_scan_finish(&s);
+	p.laser_dir[0] = 1;
+	p.laser_dir[2] = 1;
+	assert_true(cl_scan_synth(&part, 1, &p, &s) < 0);
+	assert_non_null(strstr(cl_err_msg(), "laser_dir"));
+	cl_mesh_finish(&box);
+}
+
 static void scan_noise_holes_outliers(void **state)
 {
 	(void)state;
@@ -344,7 +394,8 @@ int main(void)
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test(area_weighted), cmocka_unit_test(spaced),
 		cmocka_unit_test(scan_one_box),  cmocka_unit_test(scan_occlusion),
-		cmocka_unit_test(scan_noise_holes_outliers), cmocka_unit_test(rng),
+		cmocka_unit_test(scan_laser_shadow), cmocka_unit_test(scan_noise_holes_outliers),
+		cmocka_unit_test(rng),
 	};
 	return cmocka_run_group_tests(tests, NULL, NULL);
 }

@@ -55,6 +55,10 @@ typedef struct cl_scan_params {
 	double pallet_size[2];     /* x, y extent of the pallet top from P's origin, mm; 350 x 260 */
 	double noise_sigma_mm;     /* Gaussian noise along the camera ray, mm; 0.05 */
 	double max_incidence_deg;  /* a surface seen more obliquely than this is not measured; 80 */
+	double laser_dir[3];       /* unit direction from the surface towards the laser (parallel light, P), for
+	                              laser shadows: a point is kept only if that ray is free too and the surface
+	                              faces it within max_incidence_deg; (0, 0, 0) = no laser test (default). The
+	                              cell's laser leans 30 deg towards -x: (-0.5, 0, 0.866) */
 	int n_holes;               /* dropouts: discs of hole_radius_mm removed around random visible points; 0 */
 	double hole_radius_mm;     /* 3 */
 	double outlier_fraction;   /* fraction of the final cloud that is outliers (uniform in the box of the
@@ -78,7 +82,8 @@ enum { CL_SCAN_PALLET = -1, CL_SCAN_OUTLIER = -2 };
 
 /* Sample every part's surface (density 1 / spacing^2), keep what the camera sees: the surface faces the camera
  * (within max_incidence_deg) and the segment from the point to the camera hits no part (ray cast against all
- * parts' triangles, a BVH), add noise along the ray, cut holes, add outliers. The visible fraction of part i is
+ * parts' triangles, a BVH), and, with laser_dir set, the laser reaches it; add noise along the ray, cut holes,
+ * add outliers. The visible fraction of part i is
  * n_visible[i] / n_sampled[i]. Errors: no parts and no pallet, bad parameters (NaN, negative, fraction >= 1),
  * a part without triangles. */
 int cl_scan_synth(const cl_scan_part *parts, size_t n_parts, const cl_scan_params *p, cl_scan *out);

@@ -15,7 +15,7 @@
  * plus DIR/index.json listing the scenes and the parameters.
  *
  * usage: mkscenes [--out DIR] [--count N] [--seed S] [--models DIR] [--max-parts N] [--spacing MM]
- *                 [--noise MM] [--holes N_PER_PART] [--outliers FRACTION] */
+ *                 [--noise MM] [--holes N_PER_PART] [--outliers FRACTION] [--laser-shadow] */
 #include "clampless/error.h"
 #include "clampless/log.h"
 #include "clampless/mesh.h"
@@ -37,6 +37,7 @@ static const char *const model_names[] = { "plate", "bracket", "pin" };
 struct opts {
 	const char *out, *models;
 	int count, max_parts, holes;
+	bool laser_shadow;
 	unsigned long long seed;
 	double spacing, noise, outliers;
 };
@@ -45,6 +46,7 @@ static int usage(FILE *f, int rc)
 {
 	fprintf(f, "usage: mkscenes [--out DIR] [--count N] [--seed S] [--models DIR] [--max-parts N]\n"
 		   "                [--spacing MM] [--noise MM] [--holes N_PER_PART] [--outliers FRACTION]\n"
+		   "                [--laser-shadow]   (also drop what the cell's tilted laser cannot reach)\n"
 		   "  defaults: --out build-bench/scenes --count 24 --seed 1 --models config/models --max-parts 8\n"
 		   "            --spacing 0.5 --noise 0.05 --holes 1 --outliers 0.01\n");
 	return rc;
@@ -81,8 +83,9 @@ static int mkdirs(const char *dir)
 
 static json_t *scan_json(const cl_scan_params *sp)
 {
-	return json_pack("{s:[f,f,f], s:f, s:f, s:f, s:i, s:f, s:f, s:[f,f]}", "camera", sp->camera[0],
-			 sp->camera[1], sp->camera[2], "spacing_mm", sp->spacing_mm, "noise_sigma_mm",
+	return json_pack("{s:[f,f,f], s:[f,f,f], s:f, s:f, s:f, s:i, s:f, s:f, s:[f,f]}", "camera", sp->camera[0],
+			 sp->camera[1], sp->camera[2], "laser_dir", sp->laser_dir[0], sp->laser_dir[1], sp->laser_dir[2],
+			 "spacing_mm", sp->spacing_mm, "noise_sigma_mm",
 			 sp->noise_sigma_mm, "max_incidence_deg", sp->max_incidence_deg, "n_holes", sp->n_holes,
 			 "hole_radius_mm", sp->hole_radius_mm, "outlier_fraction", sp->outlier_fraction,
 			 "pallet_size", sp->pallet_size[0], sp->pallet_size[1]);
@@ -122,6 +125,10 @@ static int one_scene(const struct opts *o, cl_scene *s, int k, json_t *index)
 	sp.hole_radius_mm = 3;
 	sp.outlier_fraction = o->outliers;
 	sp.seed = cl_rng_next(&rng);
+	if (o->laser_shadow) { /* the cell's laser leans 30 deg towards -x (config/sim.conf T_T_L) */
+		sp.laser_dir[0] = -0.5;
+		sp.laser_dir[2] = sqrt(0.75);
+	}
 	cl_scan scan;
 	if ((rc = cl_scan_synth(parts, (size_t)n, &sp, &scan)) < 0)
 		return rc;
@@ -194,6 +201,10 @@ int main(int argc, char **argv)
 		const char *a = argv[i];
 		if (!strcmp(a, "-h") || !strcmp(a, "--help"))
 			return usage(stdout, 0);
+		if (!strcmp(a, "--laser-shadow")) {
+			o.laser_shadow = true;
+			continue;
+		}
 		if (i + 1 >= argc) {
 			fprintf(stderr, "mkscenes: %s needs a value\n", a);
 			return usage(stderr, 2);
