@@ -19,5 +19,6 @@ int cmd_cellio(int argc, char **argv);
 int cmd_mode(int argc, char **argv);
 int cmd_reset(int argc, char **argv);
 int cmd_log(int argc, char **argv);
+int cmd_camera(int argc, char **argv);
 
 #endif

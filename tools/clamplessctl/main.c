@@ -29,6 +29,7 @@ static const struct command commands[] = {
 	{ "mode", cmd_mode, "the daemon's mode: manual (cycle paused, operator drives) or auto" },
 	{ "reset", cmd_reset, "acknowledge the daemon's alarm" },
 	{ "log", cmd_log, "the journal's last cycles (from the daemon or the journal file)" },
+	{ "camera", cmd_camera, "open the configured camera directly, take frames: rate, drops, brightness, a PGM" },
 };
 
 static void usage(FILE *f)
