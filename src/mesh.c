@@ -80,14 +80,19 @@ static int host_is_le(void)
 	return c == 1;
 }
 
+/* Reverse a 2-, 4- or 8-byte value in place (other sizes are left alone). Spelt out per size: the loop form
+ * makes GCC 12 at -O3 warn about writes past the 8-byte buffers it is given. */
 static void swap_bytes(void *p, size_t n)
 {
-	unsigned char *c = p;
-	for (size_t i = 0; i < n / 2; i++) {
-		unsigned char t = c[i];
-		c[i] = c[n - 1 - i];
-		c[n - 1 - i] = t;
+	unsigned char *c = p, t;
+#define SWAP(i, j) (t = c[i], c[i] = c[j], c[j] = t)
+	switch (n) {
+	case 2: SWAP(0, 1); break;
+	case 4: SWAP(0, 3); SWAP(1, 2); break;
+	case 8: SWAP(0, 7); SWAP(1, 6); SWAP(2, 5); SWAP(3, 4); break;
+	default: break;
 	}
+#undef SWAP
 }
 
 /* ---------------------------------------------------------------------------------------------------------
