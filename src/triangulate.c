@@ -173,3 +173,27 @@ int cl_triangulate_profile(const cl_camera_model *cam, const cl_triangulate_para
 	out->n = k;
 	return (int)k;
 }
+
+int cl_triangulate_scan_rows(const cl_camera_model *cam, const cl_plane *pl, double z_P)
+{
+	/* the line: n . p + d = 0 and p.z = z_P; direction n x z */
+	const double *n = pl->n;
+	double dir[3] = { n[1], -n[0], 0 }, dn = sqrt(dir[0] * dir[0] + dir[1] * dir[1]);
+	if (!(dn > 1e-9))
+		return cl_errorf(-CL_ERANGE, "triangulate: the laser plane is parallel to the surface z = %g", z_P);
+	dir[0] /= dn;
+	dir[1] /= dn;
+	/* its point nearest the optical axis' foot on that surface */
+	double o[3], a[3];
+	if (cl_camera_ray(cam, cam->cx, cam->cy, o, a) < 0 || fabs(a[2]) < 1e-9)
+		return cl_errorf(-CL_ERANGE, "triangulate: the optical axis does not meet the surface z = %g", z_P);
+	double s = (z_P - o[2]) / a[2], f[3] = { o[0] + s * a[0], o[1] + s * a[1], z_P };
+	/* move f onto the line along the in-surface normal of the line, (n.x, n.y) */
+	double m2 = n[0] * n[0] + n[1] * n[1], e = n[0] * f[0] + n[1] * f[1] + n[2] * z_P + pl->d;
+	double p0[3] = { f[0] - e * n[0] / m2, f[1] - e * n[1] / m2, z_P };
+	double pa[3] = { p0[0] - 20 * dir[0], p0[1] - 20 * dir[1], z_P }, pb[3] = { p0[0] + 20 * dir[0], p0[1] + 20 * dir[1], z_P };
+	double ua[2], ub[2];
+	if (cl_camera_project(cam, pa, ua) < 0 || cl_camera_project(cam, pb, ub) < 0)
+		return cl_errorf(-CL_ERANGE, "triangulate: the laser line on z = %g is not in front of the camera", z_P);
+	return fabs(ub[1] - ua[1]) > fabs(ub[0] - ua[0]) ? 1 : 0;
+}

@@ -343,6 +343,28 @@ static void rejections_are_counted(void **state)
 	free(out);
 }
 
+static void which_way_to_scan(void **state)
+{
+	(void)state;
+	cl_camera_model cam;
+	cl_camera_model_default_cell(&cam);
+	/* the cell's sweep: the line runs along the pallet's y, the image's columns: scan rows */
+	for (double x = -200; x <= 100; x += 100) {
+		cl_tf T_P_L = T_P_L_at(x);
+		cl_plane pl = cl_plane_from_tf(&T_P_L);
+		assert_int_equal(cl_triangulate_scan_rows(&cam, &pl, 0), 1);
+		assert_int_equal(cl_triangulate_scan_rows(&cam, &pl, 50), 1);
+	}
+	/* a line along the pallet's x runs along the image's rows: scan columns */
+	double a = 35 * M_PI / 180;
+	cl_plane across = { .n = { 0, cos(a), sin(a) }, .d = -cos(a) * 130 };
+	assert_int_equal(cl_triangulate_scan_rows(&cam, &across, 0), 0);
+	/* a plane parallel to the surface has no line on it */
+	cl_plane flat = { .n = { 0, 0, 1 }, .d = -10 };
+	assert_int_equal(cl_triangulate_scan_rows(&cam, &flat, 0), -CL_ERANGE);
+	assert_non_null(strstr(cl_err_msg(), "parallel"));
+}
+
 static void params_from_config(void **state)
 {
 	(void)state;
@@ -377,6 +399,7 @@ int main(void)
 		cmocka_unit_test(round_trip_along_rows),
 		cmocka_unit_test(round_trip_along_columns),
 		cmocka_unit_test(rejections_are_counted),
+		cmocka_unit_test(which_way_to_scan),
 		cmocka_unit_test(params_from_config),
 	};
 	return cmocka_run_group_tests(tests, NULL, NULL);

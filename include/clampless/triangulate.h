@@ -90,6 +90,14 @@ int cl_triangulate_params_from_config(const struct cl_config *cfg, cl_triangulat
 int cl_triangulate_pixel(const cl_camera_model *cam, const cl_plane *laser_P, double u, double v, double p_P[3],
 			 double *sin_angle);
 
+/* Which way the laser line runs in the image, so that the extractor can be set up to cross it: cuts the plane
+ * with the surface z = z_P in P, projects a stretch of that line around where it is nearest the optical axis,
+ * and returns 1 when it runs more along the image's columns than its rows (scan rows: cl_profile.along_rows =
+ * 1, laserline's params.along_rows), 0 when along the rows (scan columns), or -CL_ERANGE (with a message) when
+ * the line is not in front of the camera or the plane is parallel to the surface. The simulated cell's sweep
+ * gives 1. */
+int cl_triangulate_scan_rows(const cl_camera_model *cam, const cl_plane *laser_P, double z_P);
+
 /* The whole profile, into *out (out->capacity >= in->n, else -CL_ERANGE with a message). Returns the number of
  * points kept (out->n), or a negative code for bad arguments (-CL_EINVAL also for a laser plane with a NaN or a
  * zero normal; a normal that is not unit is normalised). Fills frame_id, t_ns, n_in, dropped, laser_P. */
