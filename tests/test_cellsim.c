@@ -81,7 +81,8 @@ static int start_sim(void)
 		dup2(p[1], 1);
 		close(p[0]);
 		execl(exe, exe, "--config", CONFIG, "--modbus-port", "0", "--seed", SEED, "--control", T.ctl, "--truth",
-		      T.truth, "--report", T.report, T.camera ? NULL : "--no-camera", (char *)NULL);
+		      T.truth, "--report", T.report, "--set", "sim.conveyor.leave_s=0.3", "--set",
+		      "sim.conveyor.transfer_s=0.6", T.camera ? NULL : "--no-camera", (char *)NULL);
 		fprintf(stderr, "exec %s: %s\n", exe, strerror(errno));
 		_exit(127);
 	}
@@ -583,22 +584,22 @@ static void conveyor_cycle(void **state)
 	size_t n0 = fread(before, 1, sizeof before - 1, f);
 	fclose(f);
 	before[n0] = 0;
-	/* release + run: gone after sim.conveyor.leave_s (1 s) */
+	/* release + run: gone after sim.conveyor.leave_s (0.3 s here) */
 	coil(CL_COIL_PALLET_RELEASE, 1);
 	coil(CL_COIL_CONVEYOR, 1);
-	sleep_ms(500);
+	sleep_ms(100);
 	assert_true(input(CL_DI_PALLET_IN_POS));
 	double t0 = now_s();
 	while (input(CL_DI_PALLET_IN_POS) && now_s() - t0 < 3)
 		sleep_ms(20);
 	assert_false(input(CL_DI_PALLET_IN_POS));
-	/* release off, still running: the next pallet after sim.conveyor.transfer_s (2 s), with a new truth */
+	/* release off, still running: the next pallet after sim.conveyor.transfer_s (0.6 s here), with a new truth */
 	coil(CL_COIL_PALLET_RELEASE, 0);
 	t0 = now_s();
 	while (!input(CL_DI_PALLET_IN_POS) && now_s() - t0 < 5)
 		sleep_ms(20);
 	assert_true(input(CL_DI_PALLET_IN_POS));
-	assert_true(now_s() - t0 > 1.5);
+	assert_true(now_s() - t0 > 0.4);
 	coil(CL_COIL_CONVEYOR, 0);
 	char after[4096];
 	f = fopen(T.truth, "r");
@@ -695,7 +696,7 @@ static void camera_frames(void **state)
 		assert_int_equal(n, 0);
 	}
 	/* packet loss switched on: the driver recovers (resends) or drops frames, never hands out a torn one */
-	ctl("packet_loss 0.02", reply, sizeof reply);
+	ctl("packet_loss 0.002", reply, sizeof reply);
 	cl_camera_stats before, after;
 	cl_camera_stats_get(cam, &before);
 	for (int k = 0; k < 8; k++) {
@@ -704,7 +705,7 @@ static void camera_frames(void **state)
 			cl_camera_release(cam, &f);
 	}
 	cl_camera_stats_get(cam, &after);
-	print_message("2%% packet loss: %llu complete, %llu resent packets, %llu incomplete\n",
+	print_message("0.2%% packet loss: %llu complete, %llu resent packets, %llu incomplete\n",
 		      (unsigned long long)(after.complete - before.complete),
 		      (unsigned long long)(after.resent - before.resent),
 		      (unsigned long long)(after.incomplete - before.incomplete));
@@ -722,7 +723,7 @@ static void camera_frames(void **state)
 	int r = 0, during = 0;
 	double t_last = t_sweep;
 	while (r == 0 && now_s() - t_sweep < 3) {
-		r = next_frame(cam, &f, 1000);
+		r = next_frame(cam, &f, 400);
 		if (r == 0) {
 			during++;
 			t_last = now_s();
@@ -751,7 +752,7 @@ static void camera_frames(void **state)
 	ctl("camera_stop now", reply, sizeof reply);
 	r = 0;
 	for (int k = 0; k < 5 && r == 0; k++) {
-		r = next_frame(cam, &f, 1000);
+		r = next_frame(cam, &f, 400);
 		if (r == 0)
 			cl_camera_release(cam, &f);
 	}

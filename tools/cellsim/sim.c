@@ -682,8 +682,12 @@ void sim_update(struct sim *s, double now)
 		s->pallet++;
 		if (new_pallet(s, NULL) < 0)
 			cl_err("cellsim: pallet %d: %s", s->pallet, cl_err_msg());
-		else
-			cl_info("cellsim: pallet %d in position (%d parts)", s->pallet, s->scene->n_parts);
+		else {
+			int n = 0;
+			for (int i = 0; i < s->n_parts; i++)
+				n += s->parts[i].pallet == s->pallet;
+			cl_info("cellsim: pallet %d in position (%d parts)", s->pallet, n);
+		}
 	}
 }
 
