@@ -162,10 +162,11 @@ static void take_snapshot(struct ctl *c)
 	if (atomic_load(&a->snap_request) || !atomic_load(&a->snap_ready))
 		return;
 	uint32_t w = a->snap_width, h = a->snap_height, n = a->snap_profile.n;
-	/* the laser runs off the parts at a sweep's end: as "the last frame" keep the last one with a line, unless
-	 * someone waits for the next frame whatever it shows, or the kept one is from an earlier sweep */
-	bool lineless = cl_profile_count(&a->snap_profile) == 0;
-	bool keep_old = lineless && c->have_frame && c->kept_found > 0 && c->n_waiters == 0 &&
+	/* the line runs out of the picture at a sweep's ends: as "the last frame" keep the last one that shows a good
+	 * part of it (at least half the columns of the kept one), unless someone waits for the next frame whatever it
+	 * shows, or the kept one is from an earlier sweep */
+	uint32_t found = cl_profile_count(&a->snap_profile);
+	bool keep_old = found < c->kept_found / 2 && c->have_frame && c->n_waiters == 0 &&
 			a->snap_profile.t_ns - c->frame_t_ns < 5000000000LL;
 	if (!keep_old && (size_t)w * h <= (size_t)c->d->camera_model.width * c->d->camera_model.height) {
 		memcpy(c->pixels, a->snap_pixels, (size_t)w * h);
@@ -185,7 +186,7 @@ static void take_snapshot(struct ctl *c)
 		c->frame_id = a->snap_profile.frame_id;
 		c->frame_t_ns = a->snap_profile.t_ns;
 		c->have_frame = true;
-		c->kept_found = lineless ? 0 : cl_profile_count(&a->snap_profile);
+		c->kept_found = found;
 		c->n_frames++;
 	}
 	atomic_store(&a->snap_ready, false);
@@ -366,7 +367,7 @@ static void ms_step(struct ctl *c)
 	}
 }
 
-static int start_scan(struct ctl *c, uint64_t conn, const cl_ctl_req *req)
+static int start_scan(struct ctl *c, uint64_t conn, const cl_ctl_req *req, const cl_ctl_peer *peer)
 {
 	struct daemon *d = c->d;
 	const char *why = NULL;
@@ -391,6 +392,8 @@ static int start_scan(struct ctl *c, uint64_t conn, const cl_ctl_req *req)
 		return cl_ctl_send_error(c->srv, conn, req->id, CL_CTL_ERR_BUSY, "scan: %s (cycle state %s)", why,
 					 cycle_state_name(d->state)),
 		       0;
+	cl_notice("ctl: manual scan by pid %d uid %u", (int)peer->pid, (unsigned)peer->uid);
+	journal(d, "scan", peer, NULL);
 	c->ms_conn = conn;
 	c->ms_id = req->id ? json_incref(req->id) : NULL;
 	c->ms = MS_GOTO;
@@ -734,9 +737,7 @@ static int handle(cl_ctl_server *s, uint64_t conn, const cl_ctl_peer *peer, cons
 	if (!strcmp(cmd, "scan")) {
 		if (cl_ctl_args_check(req, none) < 0)
 			return bad_args(c, conn, req);
-		cl_notice("ctl: manual scan by pid %d uid %u", (int)peer->pid, (unsigned)peer->uid);
-		journal(d, "scan", peer, NULL);
-		return start_scan(c, conn, req);
+		return start_scan(c, conn, req, peer);
 	}
 	return cl_ctl_send_error(s, conn, req->id, CL_CTL_ERR_UNKNOWN, "%s: not served here", cmd), 0;
 }
