@@ -545,10 +545,12 @@ int cl_scan_synth(const cl_scan_part *parts, size_t n_parts, const cl_scan_param
 	/* outliers: laser reflections and stray light, in the box around the parts */
 	if (p->outlier_fraction > 0 && out->cloud.n > 0) {
 		size_t no = (size_t)llround(p->outlier_fraction / (1 - p->outlier_fraction) * (double)out->cloud.n);
-		if (n_parts == 0) {
-			bmin[0] = bmin[1] = 0;
-			bmax[0] = p->pallet_size[0];
-			bmax[1] = p->pallet_size[1];
+		/* over the whole pallet when it is scanned, so the outliers' density does not grow as the parts
+		 * get fewer (a lone pin under 1 % of a pallet's points would sit in a cloud of them) */
+		if (n_parts == 0 || p->pallet) {
+			bmin[0] = bmin[1] = 20;
+			bmax[0] = p->pallet_size[0] - 20;
+			bmax[1] = p->pallet_size[1] - 20;
 		}
 		for (size_t j = 0; j < no; j++) {
 			float q[3], nn[3];

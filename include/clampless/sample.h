@@ -61,9 +61,9 @@ typedef struct cl_scan_params {
 	                              cell's laser leans 30 deg towards -x: (-0.5, 0, 0.866) */
 	int n_holes;               /* dropouts: discs of hole_radius_mm removed around random visible points; 0 */
 	double hole_radius_mm;     /* 3 */
-	double outlier_fraction;   /* fraction of the final cloud that is outliers (uniform in the box of the
-	                              parts, 20 mm margin, 1 mm above the pallet up to 10 mm over the tallest
-	                              part); 0 */
+	double outlier_fraction;   /* fraction of the final cloud that is outliers, uniform from 1 mm above the
+	                              pallet to 10 mm over the tallest part, over the pallet when it is scanned,
+	                              else over the parts' box with a 20 mm margin; 0 */
 	uint64_t seed;             /* 1 */
 } cl_scan_params;
 
