@@ -91,6 +91,8 @@ static void *acq_main(void *arg)
 	}
 	int backoff_ms = 50;
 	while (atomic_load(&a->run)) {
+		if (atomic_exchange(&a->reopen_request, false))
+			atomic_store(&a->camera_ok, false); /* the loop saw the frames stop: reopen as after an error */
 		if (!atomic_load(&a->camera_ok)) {
 			/* The camera was lost: stop and start again reopens it (camera.h); wait between tries. */
 			cl_camera_stop(a->cam);

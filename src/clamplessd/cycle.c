@@ -514,6 +514,14 @@ void cycle_tick(struct daemon *d)
 	int mp;
 	switch (d->state) {
 	case ST_START:
+		if (st.state == CL_STATE_FAULT && !st.estop) {
+			/* e.g. its watchdog tripped while no daemon was running: the cause is gone now that we are here */
+			if (since_ms(d) > 200) {
+				cl_notice("robot in fault %s at start-up: resetting it", cl_cellmap_fault_name(st.fault));
+				send_reset(d);
+			}
+			break;
+		}
 		if (st.state == CL_STATE_MOVING || robot_fault || !st.robot_ready)
 			break; /* let a motion from before the restart finish, and the robot come up */
 		if (d->cycle_open) {
@@ -591,7 +599,14 @@ void cycle_tick(struct daemon *d)
 		output(d, CL_OUT_LASER, false);
 		drain_ring(d);
 		{
-			bool camera_trouble = atomic_load(&d->acq.c.camera_errors) != d->times.camera_errors_at_start || !atomic_load(&d->acq.camera_ok);
+			/* The camera failed during the sweep when it said so, or when its frames stopped before the sweep
+			 * ended (a camera that vanished without a word yet). */
+			int64_t last_frame = atomic_load(&d->acq.c.last_frame_ns);
+			bool frames_stopped = last_frame < d->times.t_sweep_end - 250000000;
+			bool camera_trouble = atomic_load(&d->acq.c.camera_errors) != d->times.camera_errors_at_start ||
+					      !atomic_load(&d->acq.camera_ok) || frames_stopped;
+			if (camera_trouble)
+				atomic_store(&d->acq.reopen_request, true);
 			double sweep_s = (double)(d->times.t_sweep_end - d->times.t_sweep_start) / 1e9;
 			const cl_tri_counts *dr = &d->times.dropped;
 			cl_info("cycle %llu: sweep %.2f s, %llu profiles, %zu points (dropped: %u no line, %u invalid, %u grazing, "
@@ -686,6 +701,10 @@ void cycle_tick(struct daemon *d)
 		}
 		d->cycle_open = false;
 		d->cycles_done++;
+		if (d->reload_requested) { /* between cycles: now */
+			d->reload_requested = false;
+			daemon_reload(d);
+		}
 		if (d->max_cycles > 0 && d->cycles_done >= (uint64_t)d->max_cycles) {
 			cl_notice("%llu cycles done, as asked: stopping", (unsigned long long)d->cycles_done);
 			set_state(d, ST_STOPPED);

@@ -48,6 +48,7 @@ struct acquisition {
 	atomic_bool run;      /* thread keeps going */
 	atomic_bool scanning; /* frames are turned into profiles (laser on, sweep running) */
 	atomic_bool camera_ok;
+	atomic_bool reopen_request; /* set by the loop: stop and start the camera again */
 	struct acq_counters c;
 	cl_camera *cam;
 	const cl_camera_model *model;
