@@ -10,6 +10,9 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 /* Columns handled per pass-1 strip at most (4 bytes of state each on the stack), and the stack bytes for the
  * strip's block maxima: a 1600x1200 frame (75 blocks of 16 rows) goes in two strips. */
@@ -653,7 +656,21 @@ static void columns(const cl_laserline_params *P, const uint8_t *img, uint32_t h
 static int row_blocks(const uint8_t *row, uint32_t width, int B, uint8_t *rb)
 {
 	int nb = 0;
-	for (uint32_t i0 = 0; i0 < width; i0 += (uint32_t)B, nb++) {
+	uint32_t i0 = 0;
+#if defined(__SSE2__)
+	/* 16 bytes at a time, a horizontal max in four shifts; B is a multiple of 16 */
+	for (; i0 + (uint32_t)B <= width; i0 += (uint32_t)B, nb++) {
+		__m128i v = _mm_loadu_si128((const __m128i *)(row + i0));
+		for (int k = 16; k < B; k += 16)
+			v = _mm_max_epu8(v, _mm_loadu_si128((const __m128i *)(row + i0 + k)));
+		v = _mm_max_epu8(v, _mm_srli_si128(v, 8));
+		v = _mm_max_epu8(v, _mm_srli_si128(v, 4));
+		v = _mm_max_epu8(v, _mm_srli_si128(v, 2));
+		v = _mm_max_epu8(v, _mm_srli_si128(v, 1));
+		rb[nb] = (uint8_t)_mm_cvtsi128_si32(v);
+	}
+#endif
+	for (; i0 < width; i0 += (uint32_t)B, nb++) {
 		uint32_t end = i0 + (uint32_t)B < width ? i0 + (uint32_t)B : width;
 		uint8_t v = 0;
 		for (uint32_t i = i0; i < end; i++)
