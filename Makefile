@@ -45,6 +45,8 @@ BENCH_BIN := $(patsubst tools/bench/%,$(BUILD)/bench/%,$(basename $(filter-out %
 TEST_SRC := $(wildcard tests/test_*.c)
 TEST_BIN := $(patsubst tests/%.c,$(BUILD)/tests/%,$(TEST_SRC))
 TEST_HELPERS := $(patsubst %,$(BUILD)/%.o,$(wildcard tests/support/*.c))
+# Kept, not removed as intermediates after a link: a parallel make linking another test still needs them.
+.SECONDARY: $(TEST_HELPERS)
 
 .PHONY: all deps deps-bench check bench run install clean
 all: $(LIB) $(PROG_BIN) $(TEST_BIN) $(BENCH_BIN)
