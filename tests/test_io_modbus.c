@@ -489,6 +489,53 @@ static void test_garbage_and_wrong_map(void **state)
 	assert_int_equal(rc, 0);
 }
 
+/* Many garbage replies of every length, raw and inside a well-formed MBAP header: every call returns an error
+ * in bounded time, nothing crashes (run it under SAN=1), and the client comes back when the server does. */
+static void test_garbage_fuzz(void **state)
+{
+	struct fix *f = *state;
+	cl_config *cfg;
+	cl_cell_io *io;
+	char text[512];
+	snprintf(text, sizeof text,
+		 "modbus = { port = %d; response_timeout_ms = 20; connect_timeout_ms = 100; heartbeat_ms = 20;"
+		 " watchdog_ms = 0; ack_timeout_ms = 50; reconnect_min_ms = 1; reconnect_max_ms = 1; };",
+		 cellmap_server_port(f->srv));
+	assert_int_equal(cl_config_parse(text, "fuzz.conf", &cfg), 0);
+	assert_int_equal(cl_cell_io_open("modbus", cfg, "modbus", &io), 0);
+	struct cl_cell_status st;
+	struct cl_cell_cmd mv = { .code = CL_CMD_MOVE_TO, .speed_mm_s = 50.0, .a = f->home };
+	int errors = 0;
+	for (int round = 0; round < 60; round++) {
+		int len = 1 + (round * 37) % 200;
+		cellmap_server_set_mode(f->srv, round % 2 ? CMS_GARBAGE_FRAMED : CMS_GARBAGE, len);
+		sleep_ms(2); /* past the 1 ms back-off */
+		int64_t t0 = cl_cell_io_now_ns();
+		int rc = (round % 3 == 0) ? cl_cell_io_send(io, &mv, &(uint16_t){ 0 })
+			 : (round % 3 == 1) ? cl_cell_io_poll(io, &st)
+					    : cl_cell_io_set_output(io, CL_OUT_LASER, true);
+		assert_true(ms_since(t0) < 1000);
+		/* a framed reply may happen to be a valid answer to a write: it must never pass for a status */
+		if (rc < 0)
+			errors++;
+		else
+			assert_true(round % 3 != 1);
+	}
+	assert_true(errors >= 40);
+	struct cellmap_server_info si;
+	cellmap_server_info(f->srv, &si);
+	assert_int_equal(si.executed, 0); /* the robot never saw a command block it could take */
+	cellmap_server_set_mode(f->srv, CMS_NORMAL, 0);
+	int rc = -1;
+	for (int i = 0; i < 50 && rc < 0; i++) {
+		sleep_ms(2);
+		rc = cl_cell_io_poll(io, &st);
+	}
+	assert_int_equal(rc, 0);
+	cl_cell_io_close(io);
+	cl_config_destroy(cfg);
+}
+
 static void test_cable_pulled_and_watchdog(void **state)
 {
 	struct fix *f = *state;
@@ -677,6 +724,7 @@ int main(void)
 		cmocka_unit_test_setup_teardown(test_exception_after_write, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_silent_server_times_out, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_garbage_and_wrong_map, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_garbage_fuzz, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_cable_pulled_and_watchdog, setup, teardown),
 		cmocka_unit_test(test_no_server),
 		cmocka_unit_test(test_config_errors),

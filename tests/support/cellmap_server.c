@@ -246,14 +246,24 @@ static void handle(cellmap_server *s, const uint8_t *q, int len)
 			return;
 		}
 		break;
-	case CMS_GARBAGE: {
-		uint8_t junk[256];
-		int n = s->mode_arg > 0 && s->mode_arg <= 256 ? s->mode_arg : 16;
+	case CMS_GARBAGE:
+	case CMS_GARBAGE_FRAMED: {
+		uint8_t junk[300];
+		int n = s->mode_arg > 0 && s->mode_arg <= 256 ? s->mode_arg : 16, k = 0;
+		if (s->mode == CMS_GARBAGE_FRAMED) {
+			/* transaction id, protocol 0 and unit echoed, a length that may lie, the request's function */
+			memcpy(junk, q, 4);
+			junk[4] = (uint8_t)((n + 2) >> 8);
+			junk[5] = (uint8_t)(n + 2);
+			junk[6] = q[6];
+			junk[7] = q[7];
+			k = 8;
+		}
 		for (int i = 0; i < n; i++) {
 			s->garbage_state = s->garbage_state * 1103515245u + 12345u;
-			junk[i] = (uint8_t)(s->garbage_state >> 16);
+			junk[k + i] = (uint8_t)(s->garbage_state >> 16);
 		}
-		if (write(s->client_fd, junk, (size_t)n) < 0)
+		if (write(s->client_fd, junk, (size_t)(k + n)) < 0)
 			close_client(s);
 		return;
 	}

@@ -21,6 +21,7 @@ enum cellmap_server_mode {
 	CMS_EXCEPTION,      /* every request: exception reply with code `arg` (e.g. 4 SERVER DEVICE FAILURE) */
 	CMS_SILENT,         /* read requests, never answer */
 	CMS_GARBAGE,        /* answer every request with `arg` (default 16) pseudo-random bytes */
+	CMS_GARBAGE_FRAMED, /* a reply with the request's own MBAP header and function, then `arg` random bytes */
 	CMS_WRONG_MAGIC,    /* a well-formed map with the wrong magic */
 	CMS_DROP_BEFORE_CMD, /* on the next command-block write: close the connection without taking it (once) */
 	CMS_DROP_AFTER_CMD, /* on the next command-block write: take the command, close before replying (once) */
