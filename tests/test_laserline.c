@@ -295,6 +295,28 @@ static void reflections(void **state)
 	frame_free(&h);
 }
 
+/* the cell's frame, a glint across the boundary of the two strips of columns (832 for 1200 rows) */
+static void reflection_across_strips(void **state)
+{
+	(void)state;
+	cl_stripe_spec s = cl_stripe_spec_default(1600, 1200);
+	s.slope = 0.12;
+	s.curvature = 3e-5;
+	s.n_reflections = 1;
+	s.reflections[0] = (cl_stripe_reflection){ .offset = -70, .peak_ratio = 1.3, .u0 = 790, .u1 = 900 };
+	frame f;
+	frame_render(&f, &s, 1600);
+	cl_laserline_params p = cl_laserline_params_default();
+	assert_int_equal(frame_extract(&f, &p), 1600);
+	double rms, mx;
+	errors(&f, &rms, &mx);
+	if (mx > 0.15)
+		fail_msg("glint across strips: max error %.4f", mx);
+	for (uint32_t i = 780; i < 910; i++)
+		assert_int_equal((f.prof.pts[i].flags & CL_LINE_MULTI) != 0, i >= 790 && i < 900);
+	frame_free(&f);
+}
+
 static void first_and_last_rows(void **state)
 {
 	(void)state;
@@ -696,6 +718,7 @@ int main(void)
 		cmocka_unit_test(gaps_and_dark_columns),
 		cmocka_unit_test(saturation),
 		cmocka_unit_test(reflections),
+		cmocka_unit_test(reflection_across_strips),
 		cmocka_unit_test(first_and_last_rows),
 		cmocka_unit_test(odd_sizes_and_strides),
 		cmocka_unit_test(along_rows),
