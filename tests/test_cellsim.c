@@ -620,6 +620,30 @@ static int next_frame(cl_camera *cam, cl_frame *f, int timeout_ms)
 	return cl_camera_next(cam, f, timeout_ms);
 }
 
+/* The camera came back: the caller's recovery of camera.h (stop, start; again while next() says -CL_EIO, which
+ * is how the backend learns that the old device is gone) until a frame arrives. */
+static void recover(cl_camera *cam)
+{
+	for (int attempt = 0; attempt < 10; attempt++) {
+		cl_camera_stop(cam);
+		int r = -1;
+		for (int k = 0; k < 20 && r < 0; k++) {
+			r = cl_camera_start(cam);
+			if (r < 0)
+				sleep_ms(250);
+		}
+		assert_int_equal(r, 0);
+		cl_frame f;
+		r = next_frame(cam, &f, 3000);
+		if (r == 0) {
+			cl_camera_release(cam, &f);
+			return;
+		}
+		print_message("after the camera came back: %s; stop and start again\n", cl_strerror(r));
+	}
+	fail_msg("the camera did not come back");
+}
+
 static void camera_frames(void **state)
 {
 	(void)state;
@@ -739,14 +763,7 @@ static void camera_frames(void **state)
 	wait_done(sweep, 5);
 	coil(CL_COIL_LASER, 0);
 	ctl("camera_start", reply, sizeof reply);
-	cl_camera_stop(cam);
-	r = -1;
-	for (int k = 0; k < 20 && r < 0; k++) {
-		r = cl_camera_start(cam);
-		if (r < 0)
-			sleep_ms(250);
-	}
-	assert_int_equal(r, 0);
+	recover(cam);
 
 	/* the camera stopped by the fault switch: no more frames; started again, the backend reopens it */
 	ctl("camera_stop now", reply, sizeof reply);
@@ -758,16 +775,7 @@ static void camera_frames(void **state)
 	}
 	assert_true(r == -CL_EIO || r == -CL_ETIMEOUT);
 	ctl("camera_start", reply, sizeof reply);
-	cl_camera_stop(cam);
-	r = -1;
-	for (int k = 0; k < 20 && r < 0; k++) {
-		r = cl_camera_start(cam);
-		if (r < 0)
-			sleep_ms(250);
-	}
-	assert_int_equal(r, 0);
-	assert_int_equal(next_frame(cam, &f, 3000), 0);
-	cl_camera_release(cam, &f);
+	recover(cam);
 	cl_camera_stats stats;
 	cl_camera_stats_get(cam, &stats);
 	assert_true(stats.complete >= 14);
