@@ -89,7 +89,8 @@ struct cl_cell_io_ops {
 	int (*send)(cl_cell_io *io, const struct cl_cell_cmd *cmd, uint16_t *seq);
 	int (*set_output)(cl_cell_io *io, enum cl_cell_output out, bool on);
 	/* The socket to watch for readability / hang-up in an event loop, -1 while the link is down. It changes on
-	 * reconnect: see cl_cell_io_set_fd_callback. */
+	 * reconnect: see cl_cell_io_set_fd_callback. Between calls no reply is outstanding, so the fd turning
+	 * readable means the peer closed the link or sent bytes unasked: call poll, which finds out and reports. */
 	int (*fd)(const cl_cell_io *io);
 };
 
