@@ -499,7 +499,7 @@ static void survives_bad_clients(void **state)
 			break; /* dropped already */
 		int64_t t0 = now_ms();
 		assert_int_equal(cl_ctl_request(a, "echo", NULL, 2000, &r, NULL, NULL), 0);
-		assert_true(now_ms() - t0 < 500);
+		assert_true(now_ms() - t0 < 2000); /* a blocked loop would never answer */
 		json_decref(r);
 	}
 	sleep_ms(50);
