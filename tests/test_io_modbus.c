@@ -9,11 +9,13 @@
 #include "clampless/cell_io.h"
 #include "clampless/cellmap.h"
 #include "clampless/error.h"
+#include "clampless/evloop.h"
 #include "clampless/log.h"
 #include "support/cellmap_server.h"
 #include "support/proc.h"
 
 #include <arpa/inet.h>
+#include <sys/epoll.h>
 #include <math.h>
 #include <netinet/in.h>
 #include <signal.h>
@@ -573,6 +575,67 @@ static void test_cable_pulled_and_watchdog(void **state)
 	assert_true(st.heartbeat_echo != 0);
 }
 
+/* The daemon's way: the socket in an epoll loop, moved by the fd callback; a server hang-up wakes the loop, the
+ * poll in the callback reports it, and the reconnect registers the new socket. */
+struct loop_fix {
+	cl_evloop *loop;
+	cl_cell_io *io;
+	int wakes, poll_errors, registered_fd;
+};
+
+static void on_readable(cl_evloop *loop, int fd, uint32_t events, void *user)
+{
+	(void)loop;
+	(void)fd;
+	(void)events;
+	struct loop_fix *lf = user;
+	lf->wakes++;
+	struct cl_cell_status st;
+	if (cl_cell_io_poll(lf->io, &st) < 0)
+		lf->poll_errors++;
+}
+
+static void move_registration(cl_cell_io *io, int old_fd, int new_fd, void *user)
+{
+	(void)io;
+	struct loop_fix *lf = user;
+	if (old_fd >= 0)
+		cl_evloop_del_fd(lf->loop, old_fd);
+	if (new_fd >= 0)
+		cl_evloop_add_fd(lf->loop, new_fd, EPOLLIN | EPOLLRDHUP, on_readable, lf);
+	lf->registered_fd = new_fd;
+}
+
+static void test_event_loop_registration(void **state)
+{
+	struct fix *f = *state;
+	struct loop_fix lf = { .io = f->io, .registered_fd = -1 };
+	assert_int_equal(cl_evloop_create(&lf.loop), 0);
+	cl_cell_io_set_fd_callback(f->io, move_registration, &lf);
+	move_registration(f->io, -1, cl_cell_io_fd(f->io), &lf);
+	/* quiet link: nothing wakes the loop */
+	assert_int_equal(cl_evloop_run_once(lf.loop, 50), 0);
+	assert_int_equal(lf.wakes, 0);
+	cellmap_server_drop(f->srv);
+	for (int i = 0; i < 20 && lf.wakes == 0; i++)
+		cl_evloop_run_once(lf.loop, 50);
+	assert_true(lf.wakes >= 1);
+	/* the poll in the callback found the hang-up (and may already have reconnected) */
+	struct cl_cell_status st;
+	int rc = -1;
+	for (int i = 0; i < 50 && rc < 0; i++) {
+		rc = cl_cell_io_poll(f->io, &st);
+		if (rc < 0)
+			sleep_ms(5);
+	}
+	assert_int_equal(rc, 0);
+	assert_true(lf.registered_fd >= 0);
+	assert_int_equal(lf.registered_fd, cl_cell_io_fd(f->io));
+	assert_int_equal(cl_evloop_run_once(lf.loop, 20), 0); /* the new socket is quiet again */
+	cl_cell_io_set_fd_callback(f->io, on_fd, f);
+	cl_evloop_destroy(lf.loop);
+}
+
 static void test_no_server(void **state)
 {
 	(void)state;
@@ -726,6 +789,7 @@ int main(void)
 		cmocka_unit_test_setup_teardown(test_garbage_and_wrong_map, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_garbage_fuzz, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_cable_pulled_and_watchdog, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_event_loop_registration, setup, teardown),
 		cmocka_unit_test(test_no_server),
 		cmocka_unit_test(test_config_errors),
 		cmocka_unit_test(test_against_cellsim),
