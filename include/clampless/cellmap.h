@@ -11,8 +11,8 @@
  *
  * The handshake, in one paragraph (details in docs/modbus.md): the client writes the whole command block
  * (CL_HR_CMD_CODE .. CL_HR_CMD_SEQ) in ONE Write Multiple Registers request; the server takes the command
- * when that write leaves CL_HR_CMD_SEQ different from CL_IR_ACK_SEQ, and before it replies it sets
- * CL_IR_ACK_SEQ = seq and CL_IR_RESULT to its verdict. A write whose seq equals CL_IR_ACK_SEQ does nothing, so a
+ * when that write leaves CL_HR_CMD_SEQ different from CL_IR_ACK_SEQ, and before it answers any later request it
+ * sets CL_IR_ACK_SEQ = seq and CL_IR_RESULT to its verdict. A write whose seq equals CL_IR_ACK_SEQ does nothing, so a
  * client may repeat a command after a reconnect and it still runs at most once. CL_IR_DONE_SEQ becomes seq when
  * the command has finished. Sequence numbers run 1..65535 and wrap to 1; 0 means "none". */
 #ifndef CLAMPLESS_CELLMAP_H
