@@ -103,6 +103,7 @@ void cl_view_params_default(cl_view_params *p)
 	p->pallet_eps_mm = 0.5;
 	p->fill_mm = 4;
 	p->min_blob_mm2 = 30;
+	p->min_blob_height_mm = 2;
 	p->max_side = 4000;
 }
 
@@ -116,8 +117,10 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 	cl_view_params_default(&p);
 	if (pp)
 		p = *pp;
-	if (!(p.mm_per_px > 0) || !(p.margin_mm >= 0) || !(p.fill_mm >= 0) || p.max_side < 64)
-		return cl_errorf(-CL_EINVAL, "view: mm_per_px must be > 0, margin_mm and fill_mm >= 0, max_side >= 64");
+	if (!(p.mm_per_px > 0) || !(p.margin_mm >= 0) || !(p.fill_mm >= 0) || p.max_side < 64 ||
+	    !(p.min_blob_height_mm >= 0))
+		return cl_errorf(-CL_EINVAL,
+				 "view: mm_per_px must be > 0, margin_mm, fill_mm and min_blob_height_mm >= 0, max_side >= 64");
 	try {
 		/* the region */
 		double x0 = p.x_min, y0 = p.y_min, x1 = p.x_max, y1 = p.y_max;
@@ -299,7 +302,10 @@ int cl_view_top(const cl_cloud *cloud, const cl_view_part *parts, size_t n_parts
 		cv::Mat explained;
 		int grow = std::max(1, (int)std::ceil(3.0 / s));
 		cv::dilate(covered, explained, cv::getStructuringElement(cv::MORPH_ELLIPSE, cv::Size(2 * grow + 1, 2 * grow + 1)));
-		cv::Mat loose = above & ~explained;
+		/* a blob must rise min_blob_height_mm above the pallet: a patch of pallet measured a little high is not
+		 * a part (it shows in the colours, not as a box) */
+		cv::Mat tall = height > pallet_top + p.min_blob_height_mm;
+		cv::Mat loose = tall & ~explained;
 		cv::morphologyEx(loose, loose, cv::MORPH_OPEN, cv::Mat::ones(3, 3, CV_8U)); /* speckle is not a part */
 		cv::Mat labels, stats, cents;
 		int nl = cv::connectedComponentsWithStats(loose, labels, stats, cents, 8, CV_32S);

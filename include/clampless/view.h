@@ -8,8 +8,8 @@
  * little off z = 0 is still the pallet); "above the pallet" is above that level + pallet_eps_mm. Gaps between
  * sweep profiles narrower than fill_mm are filled from their neighbours. Each detected part's model silhouette
  * is outlined at its pose (green: confident, yellow: confidence below 0.5, orange: ambiguous, i.e. not picked)
- * with its name and confidence and its model x/y axes; blobs above the pallet that no outline covers (rejected
- * or unknown clusters) get a red box and "?". A strip at the bottom gives the colour scale and the counts. */
+ * with its name and confidence and its model x/y axes; blobs rising min_blob_height_mm above the pallet that no
+ * outline covers (rejected or unknown clusters) get a red box and "?". A strip at the bottom gives the colour scale and the counts. */
 #ifndef CLAMPLESS_VIEW_H
 #define CLAMPLESS_VIEW_H
 
@@ -53,6 +53,7 @@ typedef struct cl_view_params {
 	double pallet_eps_mm;   /* default 0.5 */
 	double fill_mm;         /* gaps up to this wide are filled; default 4 */
 	double min_blob_mm2;    /* uncovered blobs smaller than this are not marked; default 30 */
+	double min_blob_height_mm; /* only what rises this far above the pallet can be a blob; default 2 */
 	uint32_t max_side;      /* default 4000 px */
 } cl_view_params;
 
