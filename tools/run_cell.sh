@@ -42,7 +42,7 @@ port=$(echo "$ready" | sed -n 's/.*modbus=[0-9.]*:\([0-9]*\).*/\1/p')
 echo "== clamplessd: $cycles cycles"
 CLAMPLESS_LOG=${CLAMPLESS_LOG:-notice} "$build/clamplessd" --config config/sim.conf --cycles "$cycles" \
 	-o modbus.port="$port" -o camera.id="$cam_addr" -o daemon.journal="$work/journal.log" -o daemon.ctl_socket="$work/ctl.sock" \
-	2>&1 | sed 's/^/   /'
+	${DAEMON_OPTS:-} 2>&1 | sed 's/^/   /'
 rc=${PIPESTATUS[0]}
 
 kill -INT "$sim_pid" 2>/dev/null || true

@@ -444,6 +444,8 @@ static void feed_pose(struct daemon *d)
 	int64_t host;
 	if (cl_clocksync_to_host(d->robot_clock, robot_ns, &host) < 0)
 		host = mid;
+	else
+		host += 500000; /* whole-millisecond stamps: the sample lies on average half a tick after its stamp */
 	cl_posesync_push(d->poses, host, &d->st.T_W_T);
 }
 
