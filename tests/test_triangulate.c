@@ -156,6 +156,7 @@ static void round_trip_along_rows(void **state)
 		if (i)
 			assert_true(p->col > out->pts[i - 1].col);
 	}
+	print_message("round trip along rows: %d points, worst %.2g mm (Newton)\n", n, worst);
 	assert_true(worst < 1e-3);
 
 	/* the same through the precomputed undistortion */
@@ -173,6 +174,7 @@ static void round_trip_along_rows(void **state)
 		const double *t = truth[p->col];
 		worst = fmax(worst, sqrt(pow(p->x - t[0], 2) + pow(p->y - t[1], 2) + pow(p->z - t[2], 2)));
 	}
+	print_message("round trip along rows: worst %.2g mm (undistortion map)\n", worst);
 	assert_true(worst < 1e-3);
 	/* a map of other intrinsics is refused */
 	cl_camera_model other = cam;
@@ -251,6 +253,7 @@ static void round_trip_along_columns(void **state)
 		const double *tr = truth[p->col];
 		worst = fmax(worst, sqrt(pow(p->x - tr[0], 2) + pow(p->y - tr[1], 2) + pow(p->z - tr[2], 2)));
 	}
+	print_message("round trip along columns (tilted camera): %d points, worst %.2g mm\n", n, worst);
 	assert_true(worst < 1e-3);
 	free(out);
 }
