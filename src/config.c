@@ -43,7 +43,7 @@ int cl_config_load(const char *path, cl_config **out)
 	FILE *f = fopen(path, "r");
 	if (!f)
 		return cl_errorf(-CL_ENOTFOUND, "%s: cannot open: %s", path, strerror(errno));
-	cl_config *c;
+	cl_config *c = NULL;
 	int rc = create(path, &c);
 	if (rc == 0) {
 		rc = finish_parse(c, config_read(&c->cfg, f));
@@ -61,7 +61,7 @@ int cl_config_parse(const char *text, const char *name, cl_config **out)
 	if (!text || !out)
 		return cl_errorf(-CL_EINVAL, "config: no text given");
 	*out = NULL;
-	cl_config *c;
+	cl_config *c = NULL;
 	int rc = create(name, &c);
 	if (rc < 0)
 		return rc;
@@ -229,7 +229,7 @@ int cl_config_string(const cl_config *cfg, const char *key, const char *def, con
 
 int cl_config_enum(const cl_config *cfg, const char *key, const char *const *choices, int def, int *out)
 {
-	const char *v;
+	const char *v = NULL;
 	int rc = cl_config_string(cfg, key, NULL, &v);
 	if (rc < 0)
 		return rc;
