@@ -368,6 +368,12 @@ int main(int argc, char **argv)
 		cl_err("camera: %s", cl_err_msg());
 		return 1;
 	}
+	/* a per-pixel undistortion table: triangulation 2.3x faster on the acquisition path (bench_geometry) */
+	cl_undistort_map *umap = NULL;
+	if (cl_undistort_map_create(&d->camera_model, &umap) == 0)
+		d->tri.map = umap;
+	else
+		cl_warn("undistortion map: %s: undistorting by iteration", cl_err_msg());
 	d->acq.model = &d->camera_model;
 	d->acq.tri = &d->tri;
 	d->acq.line = &d->line;
@@ -379,12 +385,6 @@ int main(int argc, char **argv)
 		return 1;
 	}
 
-	/* a per-pixel undistortion table: triangulation 2.3x faster on the acquisition path (bench_geometry) */
-	cl_undistort_map *umap = NULL;
-	if (cl_undistort_map_create(&d->camera_model, &umap) == 0)
-		d->tri.map = umap;
-	else
-		cl_warn("undistortion map: %s: undistorting by iteration", cl_err_msg());
 	cycle_init(d, &js);
 	if ((rc = ctl_open(d)) < 0) {
 		cl_err("control socket: %s", cl_err_msg());
