@@ -172,12 +172,76 @@ size_t cl_pixfmt_row_bytes(enum cl_pixfmt fmt, uint32_t width)
 	}
 }
 
-static void row_u16(const uint8_t *s, uint8_t *d, uint32_t w, unsigned shift, unsigned max)
+#if __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
+#error "the 16-bit pixel conversions below read little-endian words"
+#endif
+
+/* Four 16-bit lanes (each < 256) -> their four low bytes, packed. */
+static inline uint32_t pack_lanes(uint64_t x)
 {
-	for (uint32_t x = 0; x < w; x++) {
-		unsigned v = (unsigned)s[2 * x] | (unsigned)s[2 * x + 1] << 8;
-		d[x] = v > max ? 255 : (uint8_t)(v >> shift);
+	x = (x | x >> 8) & 0x0000ffff0000ffffULL;
+	return (uint32_t)(x | x >> 16);
+}
+
+/* 16-bit little-endian containers of `bits` bits: keep the top 8, saturate above the range. Four pixels a
+ * 64-bit word (the compiler does not vectorise the byte gathers at -O2). */
+static void row_u16(const uint8_t *restrict s, uint8_t *restrict d, uint32_t w, unsigned bits)
+{
+	const unsigned shift = bits - 8;
+	const uint64_t lane = 0x0001000100010001ULL, keep = (0xffffULL >> shift) * lane;
+	uint32_t x = 0;
+	for (; x + 4 <= w; x += 4) {
+		uint64_t a;
+		memcpy(&a, s + 2 * x, 8);
+		a = (a >> shift) & keep;                        /* each lane now < 2^(16 - shift) */
+		uint64_t hi = (a >> 8) & (0xff * lane);          /* nonzero where the lane exceeds 255 */
+		uint64_t over = ((hi + 0xff * lane) >> 8) & lane; /* 1 in those lanes */
+		uint32_t o = pack_lanes((a & 0xff * lane) | over * 0xff);
+		memcpy(d + x, &o, 4);
 	}
+	for (; x < w; x++) {
+		unsigned v = ((unsigned)s[2 * x] | (unsigned)s[2 * x + 1] << 8) >> shift;
+		d[x] = (uint8_t)(v < 255 ? v : 255);
+	}
+}
+
+static void row_high_byte(const uint8_t *restrict s, uint8_t *restrict d, uint32_t w)
+{
+	uint32_t x = 0;
+	for (; x + 4 <= w; x += 4) {
+		uint64_t a;
+		memcpy(&a, s + 2 * x, 8);
+		uint32_t o = pack_lanes((a >> 8) & 0x00ff00ff00ff00ffULL);
+		memcpy(d + x, &o, 4);
+	}
+	for (; x < w; x++)
+		d[x] = s[2 * x + 1];
+}
+
+static void row_even_byte(const uint8_t *restrict s, uint8_t *restrict d, uint32_t w)
+{
+	uint32_t x = 0;
+	for (; x + 4 <= w; x += 4) {
+		uint64_t a;
+		memcpy(&a, s + 2 * x, 8);
+		uint32_t o = pack_lanes(a & 0x00ff00ff00ff00ffULL);
+		memcpy(d + x, &o, 4);
+	}
+	for (; x < w; x++)
+		d[x] = s[2 * x];
+}
+
+/* GigE Vision packed 10/12 bits: byte 0 = p0's high 8 bits, byte 1 = both pixels' low bits, byte 2 = p1's high 8
+ * bits (GigE Vision 2.0, pixel format annex). */
+static void row_packed(const uint8_t *restrict s, uint8_t *restrict d, uint32_t w)
+{
+	uint32_t x = 0;
+	for (; x + 1 < w; x += 2, s += 3) {
+		d[x] = s[0];
+		d[x + 1] = s[2];
+	}
+	if (x < w)
+		d[x] = s[0];
 }
 
 int cl_pixfmt_to_mono8(enum cl_pixfmt fmt, const void *src, size_t src_size, size_t src_stride, uint32_t width,
@@ -206,24 +270,20 @@ int cl_pixfmt_to_mono8(enum cl_pixfmt fmt, const void *src, size_t src_size, siz
 			memcpy(dst, s, width);
 			break;
 		case CL_PIX_MONO10:
-			row_u16(s, dst, width, 2, 1023);
+			row_u16(s, dst, width, 10);
 			break;
 		case CL_PIX_MONO12:
-			row_u16(s, dst, width, 4, 4095);
+			row_u16(s, dst, width, 12);
 			break;
 		case CL_PIX_MONO16:
-			row_u16(s, dst, width, 8, 65535);
+			row_high_byte(s, dst, width);
 			break;
 		case CL_PIX_MONO10P:
 		case CL_PIX_MONO12P:
-			/* GigE Vision 2.0 annex: byte 0 = p0's high 8 bits, byte 1 = both pixels' low bits,
-			 * byte 2 = p1's high 8 bits (for 10 and 12 bits alike). */
-			for (uint32_t x = 0; x < width; x++)
-				dst[x] = s[(x / 2) * 3 + (x & 1) * 2];
+			row_packed(s, dst, width);
 			break;
 		case CL_PIX_YUYV:
-			for (uint32_t x = 0; x < width; x++)
-				dst[x] = s[2 * x];
+			row_even_byte(s, dst, width);
 			break;
 		default:
 			break;

@@ -486,6 +486,35 @@ static void test_pixfmt(void **state)
 	assert_int_equal(dst[0], 7);
 	assert_int_equal(cl_pixfmt_to_mono8(CL_PIX_MONO8, m8, 10, 2, 3, 2, dst, 4), -CL_EINVAL); /* stride < row */
 	assert_int_equal(cl_pixfmt_to_mono8(CL_PIX_COUNT, m8, 10, 5, 3, 2, dst, 4), -CL_EINVAL);
+
+	/* every width (the word-at-a-time paths and their tails) against the definition, pixel by pixel */
+	static uint8_t src[2 * 64 * 3], out[64 * 3];
+	uint64_t seed = 7;
+	for (size_t i = 0; i < sizeof src; i++) {
+		seed = seed * 6364136223846793005ULL + 1;
+		src[i] = (uint8_t)(seed >> 56);
+	}
+	for (int fmt = 0; fmt < CL_PIX_COUNT; fmt++)
+		for (uint32_t w = 1; w <= 64; w++) {
+			size_t row = cl_pixfmt_row_bytes((enum cl_pixfmt)fmt, w);
+			assert_int_equal(cl_pixfmt_to_mono8((enum cl_pixfmt)fmt, src, 3 * row, row, w, 3, out, w), 0);
+			for (uint32_t y = 0; y < 3; y++)
+				for (uint32_t x = 0; x < w; x++) {
+					const uint8_t *r = src + y * row;
+					unsigned v16 = (unsigned)r[2 * x] | (unsigned)r[2 * x + 1] << 8, want;
+					switch (fmt) {
+					case CL_PIX_MONO8: want = r[x]; break;
+					case CL_PIX_MONO10: want = v16 >= 1024 ? 255 : v16 >> 2; break;
+					case CL_PIX_MONO12: want = v16 >= 4096 ? 255 : v16 >> 4; break;
+					case CL_PIX_MONO16: want = v16 >> 8; break;
+					case CL_PIX_YUYV: want = r[2 * x]; break;
+					default: want = r[(x / 2) * 3 + (x % 2) * 2]; break; /* packed: the high bytes */
+					}
+					if (out[y * w + x] != want)
+						fail_msg("%s width %u: pixel (%u, %u) = %u, want %u", cl_pixfmt_name((enum cl_pixfmt)fmt), w,
+							 x, y, out[y * w + x], want);
+				}
+		}
 }
 
 static uint64_t lcg(uint64_t *s)

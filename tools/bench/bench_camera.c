@@ -125,6 +125,42 @@ static double udp_baseline_cpu_per_frame(int frames, double *loss)
 	return (c1 - c0) / frames;
 }
 
+/* The conversions next() does for a non-Mono8 camera, per 1600x1200 frame, against a memcpy of the 8-bit
+ * result (the least any conversion must cost). */
+static void bench_conversions(void)
+{
+	const int reps = 100;
+	uint8_t *src = malloc((size_t)W * H * 2), *dst = malloc((size_t)W * H);
+	if (!src || !dst)
+		return;
+	for (size_t i = 0; i < (size_t)W * H * 2; i++)
+		src[i] = (uint8_t)(i * 2654435761u >> 13);
+	memset(dst, 0, (size_t)W * H); /* fault the pages in before timing */
+	memcpy(dst, src, (size_t)W * H);
+	double t0 = now_s();
+	for (int r = 0; r < reps; r++) {
+		memcpy(dst, src + (r & 1), (size_t)W * H);
+		__asm__ volatile("" ::"r"(dst) : "memory");
+	}
+	double base = (now_s() - t0) / reps;
+	printf("bench: camera_memcpy_frame %.3f ms\n", base * 1e3);
+	static const enum cl_pixfmt fmts[] = { CL_PIX_MONO16, CL_PIX_MONO12, CL_PIX_MONO12P, CL_PIX_YUYV };
+	for (size_t k = 0; k < sizeof fmts / sizeof fmts[0]; k++) {
+		size_t row = cl_pixfmt_row_bytes(fmts[k], W);
+		cl_pixfmt_to_mono8(fmts[k], src, row * H, row, W, H, dst, W); /* warm */
+		t0 = now_s();
+		for (int r = 0; r < reps; r++) {
+			cl_pixfmt_to_mono8(fmts[k], src, row * H, row, W, H, dst, W);
+			__asm__ volatile("" ::"r"(dst) : "memory");
+		}
+		double t = (now_s() - t0) / reps;
+		printf("bench: camera_convert_%s %.3f ms\n", cl_pixfmt_name(fmts[k]), t * 1e3);
+		printf("bench: camera_convert_%s_vs_memcpy %.2f ratio\n", cl_pixfmt_name(fmts[k]), t / base);
+	}
+	free(src);
+	free(dst);
+}
+
 struct level {
 	double target, fps, cpu_us, cpu_pct;
 	uint64_t frames, lost, incomplete;
@@ -207,6 +243,7 @@ int main(void)
 		return 0;
 	}
 ready:;
+	bench_conversions();
 	double loss = 0;
 	double base = udp_baseline_cpu_per_frame(200, &loss);
 	printf("bench: camera_udp_baseline_cpu_per_frame %.1f us\n", base * 1e6);
