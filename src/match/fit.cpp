@@ -3,6 +3,8 @@
 
 #include "clampless/log.h"
 
+#include <flann/flann.hpp>
+
 #include <algorithm>
 #include <cstdlib>
 #include <random>
@@ -14,7 +16,7 @@ typedef Eigen::Matrix<double, 6, 6> Mat6;
 typedef Eigen::Matrix<double, 6, 1> Vec6;
 
 int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
-	bool planar)
+	bool planar, double alpha)
 {
 	int used = 0;
 	if (step < 1)
@@ -48,7 +50,34 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 			float qy = R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1];
 			float qz = R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + t[2];
 			Corr cr;
-			if (!corr(m, qx, qy, qz, &cr) || cr.dist > dm)
+			float ex = 0, ey = 0, ez = 0; /* p - s in Q, for the point-to-point part */
+			bool p2p = false;
+			float nex[3];
+			if (alpha >= 0 && !m.stri.empty()) {
+				/* exact: the closest point on the mesh, the distance gradient as the normal */
+				float qq[3] = { qx, qy, qz }, cpt[3], d;
+				if (!closest_on_mesh(m, qq, cpt, nex, &d))
+					continue;
+				cr.n = nex;
+				cr.dpl = d;
+				cr.dist = std::fabs(d);
+			} else if (alpha >= 0) {
+				int32_t si = nearest_sample(m, qx, qy, qz);
+				if (si < 0)
+					continue;
+				p2p = alpha > 0 && m.edge[si];
+				const float *sp = &m.pts[3 * (size_t)si];
+				cr.n = &m.nrm[3 * (size_t)si];
+				float dx = qx - sp[0], dy = qy - sp[1], dz = qz - sp[2];
+				cr.dpl = cr.n[0] * dx + cr.n[1] * dy + cr.n[2] * dz;
+				cr.dist = std::sqrt(dx * dx + dy * dy + dz * dz);
+				ex = Rq[0] * dx + Rq[1] * dy + Rq[2] * dz;
+				ey = Rq[3] * dx + Rq[4] * dy + Rq[5] * dz;
+				ez = Rq[6] * dx + Rq[7] * dy + Rq[8] * dz;
+			} else if (!corr(m, qx, qy, qz, &cr)) {
+				continue;
+			}
+			if (cr.dist > dm)
 				continue;
 			float u = 1 - cr.dist * cr.dist * inv2, w = u * u;
 			const float *nm = cr.n;
@@ -57,13 +86,31 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 			float ny = Rq[3] * nm[0] + Rq[4] * nm[1] + Rq[5] * nm[2];
 			float nz = Rq[6] * nm[0] + Rq[7] * nm[1] + Rq[8] * nm[2];
 			float px = p[0] - cx, py = p[1] - cy, pz = p[2] - cz;
+			float wp = w;
 			float J[6] = { py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx, nx, ny, nz };
 			int k = 0;
 			for (int a = 0; a < 6; a++) {
-				float wa = w * J[a];
+				float wa = wp * J[a];
 				for (int b = a; b < 6; b++)
 					H[k++] += wa * J[b];
 				g[a] += wa * cr.dpl;
+			}
+			if (p2p) {
+				/* point to point near the model's sharp edges (the outline of a face seen from above, a hole's
+				 * rim): e' = e - omega x (p - c) - v, rows of [-[a]x, I]. Only there: on a face's interior its
+				 * zero-mean tangential residual would only hold the pose where it is. */
+				float wq = w * (float)alpha;
+				const float Je[3][6] = { { 0, pz, -py, 1, 0, 0 }, { -pz, 0, px, 0, 1, 0 }, { py, -px, 0, 0, 0, 1 } };
+				const float e[3] = { ex, ey, ez };
+				for (int r = 0; r < 3; r++) {
+					k = 0;
+					for (int a = 0; a < 6; a++) {
+						float wa = wq * Je[r][a];
+						for (int b = a; b < 6; b++)
+							H[k++] += wa * Je[r][b];
+						g[a] += wa * e[r];
+					}
+				}
 			}
 			used++;
 		}
@@ -224,7 +271,19 @@ struct Cand {
 	int model;
 	Pose T; /* T_Q_M */
 	double score;
+	bool planar; /* from a resting face: refined in x, y, yaw only (the part lies on the pallet) */
 };
+
+/* The lowest point of the model at T (over a subsample of its surface). */
+double lowest(const Model &m, const Pose &T)
+{
+	size_t n = m.hm.size() / 3, step = std::max<size_t>(1, n / 600);
+	double z = 1e300;
+	const Vec3 r = T.R.row(2).transpose();
+	for (size_t i = 0; i < n; i += step)
+		z = std::min(z, r[0] * m.hm[3 * i] + r[1] * m.hm[3 * i + 1] + r[2] * m.hm[3 * i + 2]);
+	return z + T.t[2];
+}
 
 struct RegionStats {
 	Vec3 c;
@@ -254,6 +313,16 @@ RegionStats region_stats(const Scene &s, const std::vector<int32_t> &vox)
 	r.U.col(1) = es.eigenvectors().col(1);
 	r.U.col(2) = r.U.col(0).cross(r.U.col(1));
 	r.c = c;
+	/* the top: a high percentile, not the maximum (a stray point above the part must not set it) */
+	{
+		std::vector<float> zs;
+		zs.reserve(vox.size());
+		for (int32_t v : vox)
+			zs.push_back(s.vc[3 * (size_t)v + 2]);
+		size_t k = (size_t)(0.97 * (zs.size() - 1));
+		std::nth_element(zs.begin(), zs.begin() + k, zs.end());
+		top = zs.empty() ? top : zs[k];
+	}
 	r.top = top;
 	/* the top view: one point per xy cell (the highest voxel), like the model's footprint statistics; walls
 	 * seen from the side would otherwise weigh the visible edges twice */
@@ -380,13 +449,18 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 	std::vector<Cand> c;
 	auto add = [&](const Pose &T, bool planar) {
 		Pose X = T;
-		icp(m, sub.data(), ns, 1, X, 4, 4 * vox, 1.5 * vox, planar);
-		c.push_back({ mi, X, soft_score(m, sub.data(), ns, 1, X, tau) });
+		icp(m, sub.data(), ns, 1, X, 4, 4 * vox, 1.5 * vox, planar, -1);
+		c.push_back({ mi, X, soft_score(m, sub.data(), ns, 1, X, tau), planar });
 		if (getenv("CL_MATCH_TRACE"))
 			cl_debug("hyp model %d: t0 %.1f %.1f %.1f -> %.1f %.1f %.1f score %.1f/%zu", mi, T.t[0], T.t[1], T.t[2], X.t[0],
 				 X.t[1], X.t[2], c.back().score, ns);
 	};
+	if (getenv("CL_MATCH_TRACE"))
+		cl_debug("hypotheses model %d: region %zu voxels, top %.2f, %zu cells, angle %.1f aniso %.2f", mi, region.size(),
+			 rs.top, rs.ncells, rs.angle * 180 / M_PI, rs.aniso);
 	for (const RestFace &f : m.faces) {
+		if (getenv("CL_MATCH_TRACE"))
+			cl_debug("  face height %.2f cells %d aniso %.2f", f.height, f.mcells, f.aniso);
 		bool fragment = vote_all || (double)rcells < 0.8 * f.mcells;
 		if (vote_all) {
 			/* several parts: the face's top height must be well populated somewhere in the region */
@@ -499,18 +573,195 @@ struct Fine {
 	ViewCheck vc;
 };
 
-void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, Fine &f)
+} // namespace
+
+/* The final ICP, both ways. Scene to model: exact closest points on the mesh (point-to-plane, the distance
+ * gradient beyond edges). Model to scene: the model's sharp-edge samples on faces turned up (what a camera above
+ * sees of its outline) to their nearest scene point (FLANN kd-tree on the scene points), point-to-point. Seen
+ * only from above, a face's points leave the part free to slide until a point falls off its outline; the
+ * outline's pull towards the points centres it. */
+void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, bool planar)
+{
+	size_t n = pts.size() / 3;
+	if (n < 10)
+		return;
+	std::vector<float> data(pts);
+	flann::Matrix<float> dm(data.data(), n, 3);
+	flann::Index<flann::L2_Simple<float>> kd(dm, flann::KDTreeSingleIndexParams(10));
+	kd.buildIndex();
+	flann::SearchParams sp(-1);
+	sp.cores = 1;
+	std::vector<size_t> es;
+	for (size_t i = 0; i < m.edge.size(); i++)
+		if (m.edge[i])
+			es.push_back(i);
+	size_t estep = std::max<size_t>(1, es.size() / 3000);
+	/* the scan's spacing (median distance to the nearest other point) sets the outline's hinge */
+	float hinge;
+	{
+		size_t ns = std::min<size_t>(n, 200), st = std::max<size_t>(1, n / ns);
+		std::vector<float> q2;
+		for (size_t i = 0; i < n && q2.size() < 3 * ns; i += st)
+			q2.insert(q2.end(), &pts[3 * i], &pts[3 * i] + 3);
+		size_t nq2 = q2.size() / 3;
+		std::vector<int> i2(2 * nq2);
+		std::vector<float> d2(2 * nq2);
+		flann::Matrix<float> qm(q2.data(), nq2, 3);
+		flann::Matrix<int> im(i2.data(), nq2, 2);
+		flann::Matrix<float> dmm(d2.data(), nq2, 2);
+		kd.knnSearch(qm, im, dmm, 2, sp);
+		std::vector<float> dd;
+		for (size_t i = 0; i < nq2; i++)
+			dd.push_back(std::sqrt(d2[2 * i + 1]));
+		std::nth_element(dd.begin(), dd.begin() + dd.size() / 2, dd.end());
+		hinge = dd.empty() ? 0.3f : 0.7f * dd[dd.size() / 2];
+	}
+	Vec3 c = Vec3::Zero();
+	for (size_t i = 0; i < n; i++)
+		c += Vec3(pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]);
+	c /= (double)n;
+	const float dmf = (float)dmax, inv2 = (float)(1 / (dmax * dmax));
+	std::vector<float> qbuf;
+	std::vector<size_t> qidx;
+	std::vector<int> nn;
+	std::vector<float> nd;
+	for (int it = 0; it < iters; it++) {
+		Pose Ti = T.inverse();
+		double H[21] = { 0 }, g[6] = { 0 };
+		int used = 0;
+		auto acc = [&](const float *J, float w, float r) {
+			int k = 0;
+			for (int a = 0; a < 6; a++) {
+				float wa = w * J[a];
+				for (int b = a; b < 6; b++)
+					H[k++] += wa * J[b];
+				g[a] += wa * r;
+			}
+		};
+		for (size_t i = 0; i < n; i++) {
+			const float *p = &pts[3 * i];
+			Vec3 q = Ti * Vec3(p[0], p[1], p[2]);
+			float qq[3] = { (float)q[0], (float)q[1], (float)q[2] }, cp[3], nm[3], d;
+			if (m.stri.empty()) {
+				Corr cr;
+				if (!corr(m, qq[0], qq[1], qq[2], &cr))
+					continue;
+				d = cr.dpl;
+				memcpy(nm, cr.n, sizeof nm);
+			} else if (!closest_on_mesh(m, qq, cp, nm, &d)) {
+				continue;
+			}
+			if (std::fabs(d) > dmf)
+				continue;
+			float u = 1 - d * d * inv2, w = u * u;
+			Vec3 nq = T.R * Vec3(nm[0], nm[1], nm[2]);
+			float nx = (float)nq[0], ny = (float)nq[1], nz = (float)nq[2];
+			float px = (float)(p[0] - c[0]), py = (float)(p[1] - c[1]), pz = (float)(p[2] - c[2]);
+			float J[6] = { py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx, nx, ny, nz };
+			acc(J, w, d);
+			used++;
+		}
+		/* model edge samples facing up, into Q */
+		qbuf.clear();
+		qidx.clear();
+		for (size_t k = 0; k < es.size(); k += estep) {
+			size_t i = es[k];
+			Vec3 nv = T.R * Vec3(m.nrm[3 * i], m.nrm[3 * i + 1], m.nrm[3 * i + 2]);
+			if (nv[2] < 0.7)
+				continue;
+			Vec3 pq = T * Vec3(m.pts[3 * i], m.pts[3 * i + 1], m.pts[3 * i + 2]);
+			qbuf.insert(qbuf.end(), { (float)pq[0], (float)pq[1], (float)pq[2] });
+			qidx.push_back(i);
+		}
+		size_t nq = qidx.size();
+		if (nq) {
+			nn.assign(nq, -1);
+			nd.assign(nq, 0);
+			flann::Matrix<float> qm(qbuf.data(), nq, 3);
+			flann::Matrix<int> im(nn.data(), nq, 1);
+			flann::Matrix<float> dmm(nd.data(), nq, 1);
+			kd.knnSearch(qm, im, dmm, 1, sp);
+			/* weight the outline like the scene points it stands for */
+			float wo = (float)std::max(1.0, 0.5 * (double)used / std::max<size_t>(1, nq));
+			for (size_t k = 0; k < nq; k++) {
+				if (nn[k] < 0 || nd[k] > dmf * dmf * 4)
+					continue;
+				const float *sp_ = &pts[3 * (size_t)nn[k]], *pm = &qbuf[3 * k];
+				float e[2] = { sp_[0] - pm[0], sp_[1] - pm[1] }, le = std::sqrt(e[0] * e[0] + e[1] * e[1]);
+				/* a hinge: an outline sample within `hinge` of a scene point is supported (the scan's own
+				 * spacing leaves that gap); beyond it, it is pulled in by the excess. Supported samples add
+				 * nothing, so they cannot hold the pose where it is. */
+				if (le <= hinge)
+					continue;
+				float r = le - hinge, ux = e[0] / le, uy = e[1] / le;
+				float px = (float)(pm[0] - c[0]), py = (float)(pm[1] - c[1]), pz = (float)(pm[2] - c[2]);
+				/* the model point moves by omega x a + v: e' = e - omega x a - v, so along u: r - J x */
+				const float J0[6] = { 0, pz, -py, 1, 0, 0 }, J1[6] = { -pz, 0, px, 0, 1, 0 };
+				float J[6];
+				for (int a2 = 0; a2 < 6; a2++)
+					J[a2] = ux * J0[a2] + uy * J1[a2];
+				float u = 1 - r * r * inv2 / 4;
+				acc(J, wo * u * u, r);
+			}
+		}
+		if (used < 6)
+			break;
+		Mat6 A;
+		int k = 0;
+		for (int a2 = 0; a2 < 6; a2++)
+			for (int b = a2; b < 6; b++) {
+				A(a2, b) = H[k];
+				A(b, a2) = H[k];
+				k++;
+			}
+		Vec6 gv;
+		for (int a2 = 0; a2 < 6; a2++)
+			gv[a2] = g[a2];
+		Vec6 x = Vec6::Zero();
+		if (planar) {
+			const int id[3] = { 2, 3, 4 };
+			Mat3 A3;
+			Vec3 g3;
+			for (int a2 = 0; a2 < 3; a2++) {
+				g3[a2] = gv[id[a2]];
+				for (int b = 0; b < 3; b++)
+					A3(a2, b) = A(id[a2], id[b]);
+			}
+			A3.diagonal().array() += 1e-6 * A3.trace() / 3 + 1e-12;
+			Vec3 x3 = A3.ldlt().solve(g3);
+			for (int a2 = 0; a2 < 3; a2++)
+				x[id[a2]] = x3[a2];
+		} else {
+			A.diagonal().array() += 1e-6 * A.trace() / 6 + 1e-12;
+			x = A.ldlt().solve(gv);
+		}
+		if (!x.allFinite())
+			break;
+		Vec3 w = x.head<3>(), v = x.tail<3>();
+		double ang = w.norm();
+		Mat3 Rd = ang > 1e-12 ? Mat3(Eigen::AngleAxisd(ang, w / ang)) : Mat3::Identity();
+		T.R = Rd * T.R;
+		T.t = Rd * (T.t - c) + c + v;
+		if (ang < 1e-8 && v.norm() < 1e-6)
+			break;
+	}
+	T.R = orthonormalize(T.R);
+}
+
+namespace {
+
+void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, bool planar, Fine &f)
 {
 	const Model &m = mt.models[mi];
 	const cl_match_params &p = mt.p;
 	f.T = T0;
 	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 	size_t n = f.pts.size() / 3;
-	icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), false);
+	icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), planar, -1);
 	/* the points near the refined pose, once more */
 	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 	n = f.pts.size() / 3;
-	icp(m, f.pts.data(), n, 1, f.T, 3, std::max(0.3, p.inlier_mm), std::max(0.3, p.inlier_mm), false);
+	icp_both_ways(m, f.pts, f.T, 8, std::max(0.3, p.inlier_mm), planar);
 	Pose Ti = f.T.inverse();
 	double ss = 0;
 	int in = 0;
@@ -616,15 +867,30 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			size_t ncs = cs.size() / 3;
 			const double tau = std::max(1.0, 0.5 * vox);
 			for (Cand &c : nc) {
-				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, 4, 2 * vox, 1.5 * tau, false);
+				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, 4, 2 * vox, 1.5 * tau, c.planar, -1);
 				c.score = soft_score(mt.models[c.model], cs.data(), ncs, 2, c.T, tau);
+				/* parts rest on the pallet: a floating or sunken pose is no candidate */
+				if (std::fabs(lowest(mt.models[c.model], c.T)) > p.max_lift_mm + 2 * vox)
+					c.score = -1;
+				if (getenv("CL_MATCH_TRACE"))
+					cl_debug("stage A: model %d planar %d t %.2f %.2f %.2f lowest %.2f score %.1f", c.model, c.planar,
+						 c.T.t[0], c.T.t[1], c.T.t[2], lowest(mt.models[c.model], c.T), c.score);
 			}
 			std::stable_sort(nc.begin(), nc.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
 			if (nc.size() > (size_t)p.keep_hypotheses + 1)
 				nc.resize((size_t)p.keep_hypotheses + 1);
+			while (!nc.empty() && nc.back().score < 0)
+				nc.pop_back();
 			for (Cand &c : nc) {
-				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, p.icp_iterations, 1.5 * tau, tau, false);
+				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, p.icp_iterations, 1.5 * tau, tau, c.planar, -1);
 				c.score = soft_score(mt.models[c.model], cs.data(), ncs, 1, c.T, tau);
+				/* rank by what the model explains and how much of its own top view the scan shows: a large
+				 * model over a small part explains every point but covers little */
+				ViewCheck vc;
+				view_check(mt.models[c.model], s, c.T, &vc);
+				c.score *= std::min(1.0, vc.coverage() / 0.6) * (1 - vc.see_frac());
+				if (std::fabs(vc.min_z) > p.max_lift_mm + vox)
+					c.score = 0;
 			}
 			std::stable_sort(nc.begin(), nc.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
 			if (cl_log_get_level() >= CL_LOG_DEBUG)
@@ -634,7 +900,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			/* the best acceptable of the first few */
 			for (int k = 0; k < (int)nc.size() && k < 3; k++) {
 				Fine f;
-				refine(mt, nc[k].model, s, nc[k].T, f);
+				refine(mt, nc[k].model, s, nc[k].T, nc[k].planar, f);
 				cl_debug("match: cluster %d cand %d fine: rms %.3f inliers %d frac %.2f cov %.2f see %.2f cont %.2f z %.2f",
 					 ci, k, f.rms, f.inliers, f.frac, f.vc.coverage(), f.vc.see_frac(), f.vc.cont_frac(), f.vc.min_z);
 				if (f.rms <= p.max_rms_mm && f.vc.coverage() >= p.min_coverage &&
@@ -695,7 +961,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			if (mine == 0 || shared < 0.5 * mine)
 				continue;
 			Pose T2 = c.T;
-			icp(cm, best.pts.data(), best.pts.size() / 3, 2, T2, 6, 1.5, std::max(0.3, p.inlier_mm), false);
+			icp(cm, best.pts.data(), best.pts.size() / 3, 2, T2, 6, 1.5, std::max(0.3, p.inlier_mm), c.planar, -1);
 			if (c.model == cands[chosen].model && !distinct(bm, T2, best.T, 3 * M_PI / 180, 2.0))
 				continue;
 			s2 = std::max(s2, final_score(cm, s, best.pts, T2, p.inlier_mm, best.vc));

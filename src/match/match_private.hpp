@@ -84,6 +84,10 @@ struct Model {
 	std::vector<float> pts, nrm; /* dense surface samples with unit outward normals, M */
 	std::vector<float> hm;       /* samples thinned to ~1 per mm^2 for height maps, M */
 	ClosestGrid grid;
+	std::vector<int32_t> nbr;    /* the 8 nearest samples of each sample (FLANN kd-tree, at load) */
+	std::vector<uint8_t> edge;   /* 1: a sample within ~1 mm of a sharp edge (a neighbour's normal > 30 deg off) */
+	std::vector<uint32_t> stri;  /* mesh models: the triangle each sample lies on */
+	std::vector<float> tris;     /* mesh models: 9 floats a triangle (M), for exact closest points */
 	double lat_mm = 0;           /* lateral slack of a grid lookup (half a cell diagonal + sample spacing) */
 	std::vector<RestFace> faces;
 	Vec3 centroid = Vec3::Zero(); /* of the samples */
@@ -137,6 +141,41 @@ inline bool corr(const Model &m, float qx, float qy, float qz, Corr *c)
 	return true;
 }
 
+/* The sample nearest to q (model frame): the grid's guess, then a descent over the neighbour graph. -1 when q is
+ * outside the grid. */
+inline int32_t nearest_sample(const Model &m, float qx, float qy, float qz)
+{
+	int32_t i = m.grid.lookup(qx, qy, qz);
+	if (i < 0)
+		return -1;
+	auto d2 = [&](int32_t k) {
+		const float *s = &m.pts[3 * (size_t)k];
+		float dx = qx - s[0], dy = qy - s[1], dz = qz - s[2];
+		return dx * dx + dy * dy + dz * dz;
+	};
+	float best = d2(i);
+	for (int step = 0; step < 16; step++) {
+		int32_t bi = i;
+		const int32_t *nb = &m.nbr[8 * (size_t)i];
+		for (int k = 0; k < 8; k++) {
+			float d = d2(nb[k]);
+			if (d < best) {
+				best = d;
+				bi = nb[k];
+			}
+		}
+		if (bi == i)
+			break;
+		i = bi;
+	}
+	return i;
+}
+
+/* The exact closest point on a mesh model's surface to q (M): over the triangles of the nearest sample and its
+ * neighbours. *c the point, *n the unit direction of the distance gradient (the face normal inside a face, from
+ * c to q on an edge or a vertex), *d the signed distance along n. False outside the grid or for a cloud model. */
+bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], float *d);
+
 /* Open-addressing hash from a voxel key to a voxel index. */
 struct VoxHash {
 	std::vector<uint64_t> keys; /* 0 = empty; stored as key + 1 */
@@ -182,10 +221,14 @@ int scene_build(Scene &s, const cl_match_params &p, const cl_cloud *cloud);
 
 /* ICP (point-to-plane, Tukey-weighted, trimmed at a distance that shrinks from dmax0 to dmax1 over the
  * iterations) of points (Q, 3 floats each, every `step`-th of n) to the model; T is T_Q_M, updated in place.
- * planar: only yaw about z and x, y move (a part resting on the pallet). Returns the number of
+ * planar: only yaw about z and x, y move (a part resting on the pallet). alpha >= 0: exact nearest samples
+ * (nearest_sample; else the grid's), and alpha > 0 adds point-to-point error of that weight at sharp edges. Returns the number of
  * correspondences of the last iteration. */
 int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
-	bool planar);
+	bool planar, double alpha);
+
+/* The final ICP, both ways (fit.cpp). */
+void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, bool planar);
 
 /* Soft inlier score: sum over points of max(0, 1 - (d / tau)^2). */
 double soft_score(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau);

@@ -66,7 +66,7 @@ Mat3 orthonormalize(const Mat3 &R)
 /* Samples on a triangle at spacing <= h: a grid in the frame of its longest edge, plus the centroid when the
  * triangle is too small to hold a grid point. */
 static void sample_triangle(const Vec3 &a0, const Vec3 &b0, const Vec3 &c0, double h, std::vector<float> &pts,
-			    std::vector<float> &nrm)
+			    std::vector<float> &nrm, std::vector<uint32_t> &stri, uint32_t tri)
 {
 	Vec3 v[3] = { a0, b0, c0 };
 	Vec3 n = (b0 - a0).cross(c0 - a0);
@@ -98,6 +98,7 @@ static void sample_triangle(const Vec3 &a0, const Vec3 &b0, const Vec3 &c0, doub
 			pts.push_back((float)p[d]);
 			nrm.push_back((float)n[d]);
 		}
+		stri.push_back(tri);
 	};
 	for (int i = 0; i < ni; i++) {
 		double x = (i + 0.5) * L / ni;
@@ -111,6 +112,119 @@ static void sample_triangle(const Vec3 &a0, const Vec3 &b0, const Vec3 &c0, doub
 	}
 	if (pts.size() == before)
 		push((a + b + c) / 3);
+}
+
+/* ---- exact closest points ---- */
+
+/* Closest point on triangle abc to p (Ericson, Real-Time Collision Detection, 5.1.5); *inside when it lies in
+ * the face's interior (not on an edge or a vertex). */
+static inline void closest_tri(const float *a, const float *b, const float *c, const float *p, float out[3], bool *inside)
+{
+	float ab[3], ac[3], ap[3];
+	for (int i = 0; i < 3; i++) {
+		ab[i] = b[i] - a[i];
+		ac[i] = c[i] - a[i];
+		ap[i] = p[i] - a[i];
+	}
+	auto dot = [](const float *x, const float *y) { return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]; };
+	*inside = false;
+	float d1 = dot(ab, ap), d2 = dot(ac, ap);
+	if (d1 <= 0 && d2 <= 0) {
+		memcpy(out, a, 3 * sizeof(float));
+		return;
+	}
+	float bp[3] = { p[0] - b[0], p[1] - b[1], p[2] - b[2] };
+	float d3 = dot(ab, bp), d4 = dot(ac, bp);
+	if (d3 >= 0 && d4 <= d3) {
+		memcpy(out, b, 3 * sizeof(float));
+		return;
+	}
+	float vc = d1 * d4 - d3 * d2;
+	if (vc <= 0 && d1 >= 0 && d3 <= 0) {
+		float v = d1 / (d1 - d3);
+		for (int i = 0; i < 3; i++)
+			out[i] = a[i] + v * ab[i];
+		return;
+	}
+	float cp[3] = { p[0] - c[0], p[1] - c[1], p[2] - c[2] };
+	float d5 = dot(ab, cp), d6 = dot(ac, cp);
+	if (d6 >= 0 && d5 <= d6) {
+		memcpy(out, c, 3 * sizeof(float));
+		return;
+	}
+	float vb = d5 * d2 - d1 * d6;
+	if (vb <= 0 && d2 >= 0 && d6 <= 0) {
+		float w = d2 / (d2 - d6);
+		for (int i = 0; i < 3; i++)
+			out[i] = a[i] + w * ac[i];
+		return;
+	}
+	float va = d3 * d6 - d5 * d4;
+	if (va <= 0 && (d4 - d3) >= 0 && (d5 - d6) >= 0) {
+		float w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+		for (int i = 0; i < 3; i++)
+			out[i] = b[i] + w * (c[i] - b[i]);
+		return;
+	}
+	float den = 1 / (va + vb + vc), v = vb * den, w = vc * den;
+	for (int i = 0; i < 3; i++)
+		out[i] = a[i] + ab[i] * v + ac[i] * w;
+	*inside = true;
+}
+
+bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], float *d)
+{
+	if (m.stri.empty())
+		return false;
+	int32_t si = nearest_sample(m, q[0], q[1], q[2]);
+	if (si < 0)
+		return false;
+	uint32_t cand[9];
+	int nc = 0;
+	cand[nc++] = m.stri[si];
+	for (int k = 0; k < 8; k++) {
+		uint32_t t = m.stri[m.nbr[8 * (size_t)si + k]];
+		bool dup = false;
+		for (int j = 0; j < nc; j++)
+			dup |= cand[j] == t;
+		if (!dup)
+			cand[nc++] = t;
+	}
+	float best = 1e30f;
+	bool bin = false;
+	uint32_t bt = cand[0];
+	for (int j = 0; j < nc; j++) {
+		const float *T = &m.tris[9 * (size_t)cand[j]];
+		float o[3];
+		bool in;
+		closest_tri(T, T + 3, T + 6, q, o, &in);
+		float dd = (q[0] - o[0]) * (q[0] - o[0]) + (q[1] - o[1]) * (q[1] - o[1]) + (q[2] - o[2]) * (q[2] - o[2]);
+		if (dd < best) {
+			best = dd;
+			bin = in;
+			bt = cand[j];
+			memcpy(c, o, sizeof o);
+		}
+	}
+	float e[3] = { q[0] - c[0], q[1] - c[1], q[2] - c[2] }, l = std::sqrt(best);
+	const float *T = &m.tris[9 * (size_t)bt];
+	float fn[3] = { (T[4] - T[1]) * (T[8] - T[2]) - (T[5] - T[2]) * (T[7] - T[1]),
+			(T[5] - T[2]) * (T[6] - T[0]) - (T[3] - T[0]) * (T[8] - T[2]),
+			(T[3] - T[0]) * (T[7] - T[1]) - (T[4] - T[1]) * (T[6] - T[0]) };
+	float fl = std::sqrt(fn[0] * fn[0] + fn[1] * fn[1] + fn[2] * fn[2]);
+	if (bin || l < 1e-5f) {
+		for (int i = 0; i < 3; i++)
+			n[i] = fn[i] / (fl > 0 ? fl : 1);
+		*d = n[0] * e[0] + n[1] * e[1] + n[2] * e[2];
+	} else {
+		/* beyond an edge or a vertex: the distance gradient points from the surface to q; outside or inside
+		 * follows the face normal */
+		float sgn = fn[0] * e[0] + fn[1] * e[1] + fn[2] * e[2] >= 0 ? 1.f : -1.f;
+		for (int i = 0; i < 3; i++)
+			n[i] = sgn * e[i] / l;
+		*d = sgn * l;
+	}
+	return true;
 }
 
 /* ---- closest-sample grid ---- */
@@ -251,6 +365,43 @@ int model_finish(Model &m, double spacing)
 		h.insert(vox_key((int64_t)std::floor(p[0]), (int64_t)std::floor(p[1]), (int64_t)std::floor(p[2])), 0, &ins);
 		if (ins)
 			m.hm.insert(m.hm.end(), p, p + 3);
+	}
+	/* the neighbour graph: 8 nearest samples each (the sample itself excluded), and the edge flags from the
+	 * samples within 1 mm */
+	{
+		const int k = 32;
+		flann::Matrix<float> data(m.pts.data(), n, 3);
+		flann::Index<flann::L2<float>> index(data, flann::KDTreeSingleIndexParams(12));
+		index.buildIndex();
+		std::vector<int> ids(n * k);
+		std::vector<float> d2(n * k);
+		flann::Matrix<int> mi(ids.data(), n, k);
+		flann::Matrix<float> md(d2.data(), n, k);
+		flann::SearchParams sp;
+		sp.cores = 1;
+		index.knnSearch(data, mi, md, k, sp);
+		m.nbr.resize(8 * n);
+		m.edge.assign(n, 0);
+		const float cos30 = 0.866f, r2 = 0.3f;
+		for (size_t i = 0; i < n; i++) {
+			const float *ni = &m.nrm[3 * i];
+			for (int j = 0; j < k; j++) {
+				int o = ids[i * k + j];
+				if (o < 0 || d2[i * k + j] > r2)
+					continue;
+				const float *no = &m.nrm[3 * (size_t)o];
+				if (ni[0] * no[0] + ni[1] * no[1] + ni[2] * no[2] < cos30) {
+					m.edge[i] = 1;
+					break;
+				}
+			}
+			int w = 0;
+			for (int j = 0; j < k && w < 8; j++)
+				if (ids[i * k + j] != (int)i && ids[i * k + j] >= 0)
+					m.nbr[8 * i + w++] = ids[i * k + j];
+			while (w < 8)
+				m.nbr[8 * i + w++] = (int32_t)i;
+		}
 	}
 	return build_grid(m, spacing);
 }
@@ -417,9 +568,14 @@ int model_from_mesh(Model &m, const cl_mesh *mesh)
 	double h = std::max(0.35, std::sqrt(area / 300000.0));
 	m.pts.clear();
 	m.nrm.clear();
+	m.stri.clear();
+	m.tris.clear();
 	for (uint32_t t = 0; t < mesh->n_triangles; t++) {
 		const uint32_t *tr = &mesh->triangles[3 * t];
-		sample_triangle(V(tr[0]), V(tr[1]), V(tr[2]), h, m.pts, m.nrm);
+		sample_triangle(V(tr[0]), V(tr[1]), V(tr[2]), h, m.pts, m.nrm, m.stri, t);
+		for (int k = 0; k < 3; k++)
+			for (int d = 0; d < 3; d++)
+				m.tris.push_back(mesh->vertices[3 * tr[k] + d]);
 	}
 	double com[3];
 	cl_mesh_centroid(mesh, com);

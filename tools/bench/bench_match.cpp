@@ -181,6 +181,11 @@ bool run_all(cl_match *m, const std::vector<Scene> &scenes, Summary &s, bool ver
 			}
 			used[best] = 1;
 			tp++;
+			if (verbose)
+				printf("# %s: %s err %.3f mm %.3f deg: d = (%.3f, %.3f, %.3f) rms %.3f cov %.2f conf %.2f%s\n",
+				       sc.name.c_str(), name, bt, ba * 180 / M_PI, d.T_P_M.t[0] - sc.parts[best].T.t[0],
+				       d.T_P_M.t[1] - sc.parts[best].T.t[1], d.T_P_M.t[2] - sc.parts[best].T.t[2], d.rms_mm, d.coverage,
+				       d.confidence, d.ambiguous ? " ambiguous" : "");
 			s.terr.push_back(bt);
 			s.rerr.push_back(ba * 180 / M_PI);
 			s.rms.push_back(d.rms_mm);
