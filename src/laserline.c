@@ -10,8 +10,8 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#if defined(__SSE2__)
-#include <emmintrin.h>
+#if defined(__SSE2__) || defined(__AVX2__)
+#include <immintrin.h>
 #endif
 
 /* Columns handled per pass-1 strip at most (4 bytes of state each on the stack), and the stack bytes for the
@@ -603,6 +603,75 @@ static int block_rows(uint32_t len)
 	return B;
 }
 
+/* bm = max(bm, a, b), bytewise: the whole of pass 1's per-pixel work. Written with SSE2 / AVX2 so that it is
+ * vector code at -O2 too (the compiler's own vectoriser only does it at -O3). */
+static void max_rows(uint8_t *restrict bm, const uint8_t *a, const uint8_t *b, uint32_t w)
+{
+	uint32_t x = 0;
+#if defined(__AVX2__)
+	for (; x + 32 <= w; x += 32) {
+		__m256i v = _mm256_max_epu8(_mm256_loadu_si256((const __m256i *)(a + x)),
+					    _mm256_loadu_si256((const __m256i *)(b + x)));
+		__m256i *d = (__m256i *)(bm + x);
+		_mm256_storeu_si256(d, _mm256_max_epu8(_mm256_loadu_si256(d), v));
+	}
+#endif
+#if defined(__SSE2__)
+	for (; x + 16 <= w; x += 16) {
+		__m128i v = _mm_max_epu8(_mm_loadu_si128((const __m128i *)(a + x)),
+					 _mm_loadu_si128((const __m128i *)(b + x)));
+		__m128i *d = (__m128i *)(bm + x);
+		_mm_storeu_si128(d, _mm_max_epu8(_mm_loadu_si128(d), v));
+	}
+#endif
+	for (; x < w; x++) {
+		uint8_t v = a[x] > b[x] ? a[x] : b[x];
+		bm[x] = v > bm[x] ? v : bm[x];
+	}
+}
+
+#if defined(__SSE2__)
+static inline __m128i blend16(__m128i mask, __m128i a, __m128i b)
+{
+	return _mm_or_si128(_mm_and_si128(mask, a), _mm_andnot_si128(mask, b));
+}
+#endif
+
+/* Keep, per column, the brightest block (m1 in b1) and the brightest one not next to it (m2 in b2), given
+ * block blk's maxima bm. */
+static void top2(uint8_t *m1, uint8_t *b1, uint8_t *m2, uint8_t *b2, const uint8_t *bm, uint32_t w, uint32_t blk)
+{
+	const uint8_t bk = (uint8_t)blk, bprev = (uint8_t)(blk - 1);
+	uint32_t x = 0;
+#if defined(__SSE2__)
+	const __m128i vbk = _mm_set1_epi8((char)bk), vprev = _mm_set1_epi8((char)bprev), ones = _mm_set1_epi8(-1);
+	const __m128i notfirst = blk > 0 ? ones : _mm_setzero_si128();
+	for (; x + 16 <= w; x += 16) {
+		__m128i v = _mm_loadu_si128((const __m128i *)(bm + x)), M1 = _mm_loadu_si128((const __m128i *)(m1 + x)),
+			B1 = _mm_loadu_si128((const __m128i *)(b1 + x)), M2 = _mm_loadu_si128((const __m128i *)(m2 + x)),
+			B2 = _mm_loadu_si128((const __m128i *)(b2 + x));
+		__m128i adj = _mm_and_si128(_mm_cmpeq_epi8(B1, vprev), notfirst);
+		/* unsigned v > M: max(v, M) != M */
+		__m128i gt1 = _mm_andnot_si128(_mm_cmpeq_epi8(_mm_max_epu8(v, M1), M1), ones);
+		__m128i gt2 = _mm_andnot_si128(_mm_cmpeq_epi8(_mm_max_epu8(v, M2), M2), ones);
+		__m128i c2 = _mm_andnot_si128(adj, gt2);
+		_mm_storeu_si128((__m128i *)(m2 + x), blend16(gt1, blend16(adj, M2, M1), blend16(c2, v, M2)));
+		_mm_storeu_si128((__m128i *)(b2 + x), blend16(gt1, blend16(adj, B2, B1), blend16(c2, vbk, B2)));
+		_mm_storeu_si128((__m128i *)(m1 + x), blend16(gt1, v, M1));
+		_mm_storeu_si128((__m128i *)(b1 + x), blend16(gt1, vbk, B1));
+	}
+#endif
+	for (; x < w; x++) {
+		uint8_t v = bm[x], M1 = m1[x], B1 = b1[x], M2 = m2[x], B2 = b2[x];
+		int adj = blk > 0 && B1 == bprev;
+		int gt1 = v > M1, gt2 = v > M2;
+		m2[x] = gt1 ? (adj ? M2 : M1) : (gt2 && !adj ? v : M2);
+		b2[x] = gt1 ? (adj ? B2 : B1) : (gt2 && !adj ? bk : B2);
+		m1[x] = gt1 ? v : M1;
+		b1[x] = gt1 ? bk : B1;
+	}
+}
+
 /* Columns [u0, u0 + w) of the frame: pass 1 (row-major: per-block maxima, and the brightest two blocks of
  * every column), then every column's measurement, then the multi-peak rule. bmimg holds nb x w bytes. */
 static void columns(const cl_laserline_params *P, const uint8_t *img, uint32_t height, size_t stride, uint32_t u0,
@@ -617,24 +686,14 @@ static void columns(const cl_laserline_params *P, const uint8_t *img, uint32_t h
 	memset(b2, 255, w);
 	for (uint32_t r0 = 0, blk = 0; r0 < height; r0 += (uint32_t)B, blk++) {
 		uint32_t r1 = r0 + (uint32_t)B < height ? r0 + (uint32_t)B : height;
-		uint8_t *restrict bm = bmimg + blk * w;
+		uint8_t *bm = bmimg + blk * w;
 		memcpy(bm, img + r0 * stride + u0, w);
-		for (uint32_t r = r0 + 1; r < r1; r++) {
-			const uint8_t *restrict row = img + r * stride + u0;
-			for (uint32_t x = 0; x < w; x++)
-				bm[x] = row[x] > bm[x] ? row[x] : bm[x];
-		}
-		/* keep the brightest block, and the brightest one not next to it */
-		const uint8_t bk = (uint8_t)blk, bprev = (uint8_t)(blk - 1);
-		for (uint32_t x = 0; x < w; x++) {
-			uint8_t v = bm[x], M1 = m1[x], B1 = b1[x], M2 = m2[x], B2 = b2[x];
-			int adj = blk > 0 && B1 == bprev;
-			int gt1 = v > M1, gt2 = v > M2;
-			m2[x] = gt1 ? (adj ? M2 : M1) : (gt2 && !adj ? v : M2);
-			b2[x] = gt1 ? (adj ? B2 : B1) : (gt2 && !adj ? bk : B2);
-			m1[x] = gt1 ? v : M1;
-			b1[x] = gt1 ? bk : B1;
-		}
+		uint32_t r = r0 + 1;
+		for (; r + 1 < r1; r += 2)
+			max_rows(bm, img + r * stride + u0, img + (r + 1) * stride + u0, w);
+		if (r < r1)
+			max_rows(bm, img + r * stride + u0, img + r * stride + u0, w);
+		top2(m1, b1, m2, b2, bm, w, blk);
 	}
 	for (uint32_t x = 0; x < w; x++) {
 		line1d L = { img + u0 + x, (ptrdiff_t)stride, (int)height };

@@ -18,8 +18,8 @@ echo "   a shadow (no line) over columns 1300-1379"
 	--ambient 5 --ambient-gu 0.03 --ambient-gv 0.03 \
 	--reflection 80:1.3:300:500 --reflection -45:0.5:900:1100 --gap 1300:1380 --seed 7
 
-echo "== clamplessctl extract $work/frame.png"
-"$ctl" extract "$work/frame.png" --out "$work/line.csv" 2>&1 | sed "s/^/   /"  # one cold run; make bench times it warm
+echo "== clamplessctl extract $work/frame.png --repeat 200 (median time of 200 runs, one core)"
+"$ctl" extract "$work/frame.png" --out "$work/line.csv" --repeat 200 2>&1 | sed "s/^/   /"
 
 # Join truth and result by column; the extractor's "row" is empty where it found no line.
 awk -F, '

@@ -10,23 +10,32 @@
 #include <errno.h>
 #include <math.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 #include <time.h>
 
+static int cmp_double(const void *a, const void *b)
+{
+	double x = *(const double *)a, y = *(const double *)b;
+	return x < y ? -1 : x > y;
+}
+
 static void usage(FILE *f)
 {
-	fprintf(f, "usage: clamplessctl extract IMAGE [--out FILE] [--config FILE] [--rows]\n"
+	fprintf(f, "usage: clamplessctl extract IMAGE [--out FILE] [--config FILE] [--rows] [--repeat N]\n"
 		   "  finds the laser line in an 8-bit mono PGM or PNG image, one crossing per column, and writes\n"
 		   "  CSV: column,row,peak,width,quality (row empty where the column has no line)\n"
 		   "  --out FILE     write the CSV there instead of standard output\n"
 		   "  --config FILE  take the extractor's parameters from the file's laserline { ... } group\n"
-		   "  --rows         one crossing per row (a camera turned 90 deg); the first field is then the row\n");
+		   "  --rows         one crossing per row (a camera turned 90 deg); the first field is then the row\n"
+		   "  --repeat N     extract N times and log the median time (the first run pays for cold caches)\n");
 }
 
 int cmd_extract(int argc, char **argv)
 {
 	const char *in = NULL, *out_path = NULL, *cfg_path = NULL;
 	int rows = 0;
+	long repeat = 1;
 	for (int i = 1; i < argc; i++) {
 		if (!strcmp(argv[i], "--help") || !strcmp(argv[i], "-h")) {
 			usage(stdout);
@@ -40,6 +49,14 @@ int cmd_extract(int argc, char **argv)
 			i++;
 		} else if (!strcmp(argv[i], "--rows")) {
 			rows = 1;
+		} else if (!strcmp(argv[i], "--repeat")) {
+			char *end = NULL;
+			repeat = i + 1 < argc ? strtol(argv[i + 1], &end, 10) : 0;
+			if (!end || *end || repeat < 1 || repeat > 100000) {
+				fprintf(stderr, "clamplessctl extract: --repeat needs a count in [1, 100000]\n");
+				return 2;
+			}
+			i++;
 		} else if (argv[i][0] == '-' && argv[i][1]) {
 			fprintf(stderr, "clamplessctl extract: unknown option '%s'\n", argv[i]);
 			usage(stderr);
@@ -80,12 +97,22 @@ int cmd_extract(int argc, char **argv)
 	}
 	cl_profile prof;
 	int rc = cl_profile_init(&prof, p.along_rows ? img.height : img.width);
-	struct timespec t0, t1;
-	clock_gettime(CLOCK_MONOTONIC, &t0);
-	if (rc == 0)
+	double ms = 0;
+	double *times = rc == 0 ? malloc(sizeof(double) * (size_t)repeat) : NULL;
+	if (rc == 0 && !times)
+		rc = cl_errorf(-ENOMEM, "out of memory");
+	for (long k = 0; rc >= 0 && k < repeat; k++) {
+		struct timespec t0, t1;
+		clock_gettime(CLOCK_MONOTONIC, &t0);
 		rc = cl_laserline_extract(&p, img.data, img.width, img.height, img.stride, &prof);
-	clock_gettime(CLOCK_MONOTONIC, &t1);
-	double ms = (t1.tv_sec - t0.tv_sec) * 1e3 + (t1.tv_nsec - t0.tv_nsec) * 1e-6;
+		clock_gettime(CLOCK_MONOTONIC, &t1);
+		times[k] = (t1.tv_sec - t0.tv_sec) * 1e3 + (t1.tv_nsec - t0.tv_nsec) * 1e-6;
+	}
+	if (rc >= 0) {
+		qsort(times, (size_t)repeat, sizeof *times, cmp_double);
+		ms = times[repeat / 2];
+	}
+	free(times);
 	if (rc < 0) {
 		fprintf(stderr, "clamplessctl extract: %s: %s\n", in, cl_err_msg());
 		cl_profile_finish(&prof);
@@ -117,8 +144,9 @@ int cmd_extract(int argc, char **argv)
 		fprintf(stderr, "clamplessctl extract: %s: write failed\n", out_path ? out_path : "stdout");
 		rc = 1;
 	} else {
-		cl_info("extract: %s: %ux%u, line in %d of %u %s, %.3f ms (%s)", in, img.width, img.height, found,
-			prof.n, p.along_rows ? "rows" : "columns", ms, cl_laserline_estimator_name(p.estimator));
+		cl_info("extract: %s: %ux%u, line in %d of %u %s, %.3f ms%s (%s)", in, img.width, img.height, found,
+			prof.n, p.along_rows ? "rows" : "columns", ms, repeat > 1 ? " median" : "",
+			cl_laserline_estimator_name(p.estimator));
 		rc = 0;
 	}
 	cl_profile_finish(&prof);
