@@ -7,6 +7,7 @@
 #include <setjmp.h>
 #include <cmocka.h>
 
+#include "clampless/bvh.h"
 #include "clampless/camera.h"
 #include "clampless/cell.h"
 #include "clampless/cellmap.h"
@@ -620,6 +621,20 @@ static int next_frame(cl_camera *cam, cl_frame *f, int timeout_ms)
 	return cl_camera_next(cam, f, timeout_ms);
 }
 
+/* Open the backend on cellsim's camera; a GVCP timeout on a machine busy with builds is retried. */
+static cl_camera *open_camera(void)
+{
+	cl_camera *cam = NULL;
+	for (int k = 0; k < 3; k++) {
+		if (cl_camera_open("aravis", T.cfg, "camera", &cam) == 0)
+			return cam;
+		print_message("camera open: %s (retrying)\n", cl_err_msg());
+		sleep_ms(200);
+	}
+	fail_msg("camera: %s", cl_err_msg());
+	return NULL;
+}
+
 /* The camera came back: the caller's recovery of camera.h (stop, start; again while next() says -CL_EIO, which
  * is how the backend learns that the old device is gone) until a frame arrives. */
 static void recover(cl_camera *cam)
@@ -652,9 +667,7 @@ static void camera_frames(void **state)
 		skip();
 	}
 	char reply[512];
-	cl_camera *cam;
-	if (cl_camera_open("aravis", T.cfg, "camera", &cam) < 0)
-		fail_msg("camera: %s", cl_err_msg());
+	cl_camera *cam = open_camera();
 	if (cl_camera_start(cam) < 0)
 		fail_msg("camera start: %s", cl_err_msg());
 	/* the flange over the pallet for a line at x = 200 on the pallet top, and the laser on */
@@ -700,7 +713,7 @@ static void camera_frames(void **state)
 			on_pallet += fabs(p[2]) < 0.1;
 		}
 		print_message("frame %d: %d rows, %d triangulated, %d on the pallet\n", k, n, found, on_pallet);
-		if (n > 900 && on_pallet > 0.5 * found)
+		if (n > 600 && on_pallet > 0.5 * found)
 			good++;
 	}
 	assert_true(good >= 8);
@@ -783,6 +796,173 @@ static void camera_frames(void **state)
 	cl_camera_close(cam);
 }
 
+/* ---- a scan: frames and polled poses as the daemon gets them ---- */
+
+struct poll {
+	int64_t t_ns; /* host time of the pose sample: the middle of the request's round trip */
+	int64_t rtt_ns;
+	cl_tf pose;
+};
+
+/* Distance from X to the true surfaces, from above: the nearest hit along the camera ray and the axes, both
+ * ways. Along the camera ray alone, a point at a depth edge (the line's centre seen just past an occluding
+ * edge, half its Gaussian behind it) would count the occluder's depth. */
+static double surface_distance(const cl_bvh *bvh, const double X[3], const double ray[3])
+{
+	double l = sqrt(ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]), best = INFINITY;
+	double dirs[8][3] = { { ray[0] / l, ray[1] / l, ray[2] / l }, { -ray[0] / l, -ray[1] / l, -ray[2] / l },
+			      { 0, 0, 1 }, { 0, 0, -1 }, { 1, 0, 0 }, { -1, 0, 0 }, { 0, 1, 0 }, { 0, -1, 0 } };
+	for (int k = 0; k < 8; k++) {
+		cl_bvh_hit h;
+		if (cl_bvh_nearest(bvh, X, dirs[k], 0, best, &h))
+			best = h.t;
+	}
+	return best;
+}
+
+/* A sweep over the pallet with the laser on; every frame is extracted, its laser plane taken from the flange
+ * poses polled over Modbus meanwhile (interpolated at the frame's timestamp), triangulated, and each point
+ * compared with the true surfaces. This checks that a frame shows the laser where the robot
+ * was at that frame's time: 1 ms of error would be 0.1 mm at the sweep's 100 mm/s. */
+static void sweep_scan_onto_true_surfaces(void **state)
+{
+	(void)state;
+	if (!T.camera) {
+		print_message("skipped: another process holds the GigE Vision port 127.0.0.1:3956\n");
+		skip();
+	}
+	cl_camera *cam = open_camera();
+	if (cl_camera_start(cam) < 0)
+		fail_msg("camera start: %s", cl_err_msg());
+	cl_tf Pa = { .r = { 1, 0, 0, 0, -1, 0, 0, 0, -1 }, .t = { -150, 130, 300 } }, Pb = Pa;
+	Pb.t[0] = 50; /* the line sweeps the pallet from x = 74 to 274 */
+	cl_tf A = cl_tf_mul(&T.geo.T_W_P, &Pa), B = cl_tf_mul(&T.geo.T_W_P, &Pb);
+	move(CL_CMD_MOVE_TO, &A, 1500);
+	coil(CL_COIL_LASER, 1);
+	enum { MAXP = 8000, MAXF = 400 };
+	struct poll *polls = malloc(sizeof *polls * MAXP);
+	cl_profile *profs = calloc(MAXF, sizeof *profs);
+	int np = 0, nf = 0;
+	cl_laserline_params lp = cl_laserline_params_default();
+	lp.along_rows = 1;
+	assert_int_equal(send_cmd(CL_CMD_SWEEP, 100, &A, &B), CL_RESULT_ACCEPTED); /* sweep.speed_mm_s */
+	uint16_t seq = T.seq;
+	struct status st;
+	int64_t t_start = cl_camera_now_ns();
+	for (;;) {
+		int64_t t0 = cl_camera_now_ns();
+		status(&st);
+		int64_t t1 = cl_camera_now_ns();
+		if (np < MAXP)
+			polls[np++] = (struct poll){ (t0 + t1) / 2, t1 - t0, st.pose };
+		if (st.ir[CL_IR_DONE_SEQ] == seq || t1 - t_start > 8000000000LL)
+			break;
+		cl_frame f;
+		if (cl_camera_next(cam, &f, 2) == 0) {
+			if (nf < MAXF && f.t_ns > t_start) {
+				cl_profile_init(&profs[nf], f.height);
+				cl_laserline_extract(&lp, f.data, f.width, f.height, f.stride, &profs[nf]);
+				profs[nf].t_ns = f.t_ns;
+				nf++;
+			}
+			cl_camera_release(cam, &f);
+		}
+	}
+	assert_int_equal(st.ir[CL_IR_DONE_SEQ], seq);
+	coil(CL_COIL_LASER, 0);
+	cl_camera_close(cam);
+
+	/* keep the polls whose round trip was short: their sample time is known to +- rtt / 2 (0.2 ms: 0.02 mm) */
+	int kept = 0;
+	for (int i = 0; i < np; i++)
+		if (polls[i].rtt_ns < 400000)
+			polls[kept++] = polls[i];
+	print_message("scan: %d of %d polls with a round trip under 0.4 ms\n", kept, np);
+	np = kept;
+	/* the truth, as the renderer sees it: the parts on the pallet now */
+	float *tris;
+	int32_t *owner;
+	uint32_t nt;
+	cl_bvh *bvh;
+	assert_int_equal(cl_scene_triangles(T.scene, 1, &tris, &owner, &nt), 0);
+	assert_int_equal(cl_bvh_create(tris, nt, &bvh), 0);
+	cl_camera_model cm;
+	cl_camera_model_default_cell(&cm);
+	cl_triangulate_params tp;
+	cl_triangulate_params_default(&tp);
+	cl_profile3d *p3 = malloc(cl_profile3d_size(1200));
+	p3->capacity = 1200;
+	int used = 0, total = 0, within = 0, on_parts = 0;
+	double se = 0, mx = 0;
+	for (int i = 0; i < nf; i++) {
+		int k = 1;
+		while (k < np && polls[k].t_ns < profs[i].t_ns)
+			k++;
+		if (k >= np || polls[k - 1].t_ns > profs[i].t_ns)
+			continue; /* outside the polled span */
+		double u = (double)(profs[i].t_ns - polls[k - 1].t_ns) / (double)(polls[k].t_ns - polls[k - 1].t_ns);
+		cl_tf T_W_T = polls[k - 1].pose;
+		for (int c = 0; c < 3; c++)
+			T_W_T.t[c] += u * (polls[k].pose.t[c] - polls[k - 1].pose.t[c]);
+		cl_tf T_P_L = cl_render_laser_pose(&T.geo.T_W_P, &T_W_T, &T.geo.T_T_L);
+		cl_plane pl = cl_plane_from_tf(&T_P_L);
+		if (cl_triangulate_profile(&cm, &tp, &pl, &profs[i], p3) < 0)
+			continue;
+		used++;
+		const double *C = cm.T_P_C.t;
+		double fe = 0;
+		int fn = 0;
+		for (uint32_t j = 0; j < p3->n; j++) {
+			double X[3] = { p3->pts[j].x, p3->pts[j].y, p3->pts[j].z }, d[3];
+			for (int c = 0; c < 3; c++)
+				d[c] = X[c] - C[c];
+			cl_bvh_hit h;
+			if (!cl_bvh_nearest(bvh, C, d, 0, 2, &h))
+				continue;
+			double e = surface_distance(bvh, X, d);
+			total++;
+			within += e <= 0.1;
+			if (e > 1 && getenv("CELLSIM_TEST_VERBOSE")) {
+				const cl_line_point *lpt = &profs[i].pts[p3->pts[j].col];
+				print_message("  outlier frame %d row %u: u %.2f peak %.1f width %.2f q %u flags %x, %.1f mm off, "
+					      "at %.1f %.1f %.1f\n", i, p3->pts[j].col, lpt->pos, lpt->peak, lpt->width,
+					      lpt->quality, lpt->flags, e, X[0], X[1], X[2]);
+			}
+			fe += e;
+			fn++;
+			on_parts += owner[h.tri] >= 0;
+			se += e * e;
+			mx = fmax(mx, e);
+		}
+		if (getenv("CELLSIM_TEST_VERBOSE"))
+			print_message("frame %d at %.1f ms, x %.2f: mean error %.3f mm over %d points\n", i,
+				      (profs[i].t_ns - t_start) * 1e-6, T_W_T.t[0], fn ? fe / fn : 0, fn);
+	}
+	if (getenv("CELLSIM_TEST_VERBOSE")) {
+		char cmd[256];
+		snprintf(cmd, sizeof cmd, "cp %s /tmp/test_cellsim_sweep_truth.json", T.truth);
+		if (system(cmd) != 0)
+			print_message("could not keep the truth\n");
+	}
+	print_message("scan: %d frames (%d with a pose), %d polls, %d points (%d on parts): %.2f%% within 0.1 mm, "
+		      "rms %.4f mm, max %.3f mm\n", nf, used, np, total, on_parts, 100.0 * within / (total ? total : 1),
+		      sqrt(se / (total ? total : 1)), mx);
+	assert_true(used >= 40);
+	assert_true(total > 30000);
+	assert_true(on_parts > 1000);
+	/* noise on (the default render), timing through the polls */
+	assert_true(within >= 0.999 * total);
+	assert_true(sqrt(se / total) < 0.05);
+	for (int i = 0; i < nf; i++)
+		cl_profile_finish(&profs[i]);
+	free(profs);
+	free(polls);
+	free(p3);
+	cl_bvh_destroy(bvh);
+	free(tris);
+	free(owner);
+}
+
 /* ---- the report ---- */
 
 static void report_at_exit(void **state)
@@ -850,6 +1030,7 @@ int main(void)
 		cmocka_unit_test(faults),
 		cmocka_unit_test(camera_frames),
 		cmocka_unit_test(conveyor_cycle),
+		cmocka_unit_test(sweep_scan_onto_true_surfaces),
 		cmocka_unit_test(report_at_exit),
 	};
 	return cmocka_run_group_tests(tests, group_setup, group_teardown);

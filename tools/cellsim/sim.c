@@ -572,11 +572,45 @@ static void place(struct sim *s, double now)
 	sync_scene(s);
 }
 
+/* A dropped part falls: onto the pallet when its centre of mass is above it, resting on the stable face nearest
+ * to the way it was turned, with its heading kept; elsewhere it is gone (on the floor, out of the cell). */
+static void settle(struct sim *s, struct sim_part *p)
+{
+	const cl_scene_model *md = &s->scene->models[p->model];
+	double c[3];
+	cl_tf_apply(&p->T_P_M, md->com, c);
+	if (!s->pallet_in_pos || c[0] < 0 || c[1] < 0 || c[0] > s->geo.pallet_size[0] || c[1] > s->geo.pallet_size[1]) {
+		p->where = PART_GONE;
+		return;
+	}
+	/* the pallet's down direction in M, against each stable face's down normal (row 2 of R_S_M, negated) */
+	double down[3] = { -p->T_P_M.r[2], -p->T_P_M.r[5], -p->T_P_M.r[8] };
+	int best = 0;
+	double best_dot = -2;
+	for (int k = 0; k < md->n_stable; k++) {
+		const double *r = md->stable[k].T_S_M.r;
+		double d = -(r[6] * down[0] + r[7] * down[1] + r[8] * down[2]);
+		if (d > best_dot) {
+			best_dot = d;
+			best = k;
+		}
+	}
+	cl_tf S = md->stable[best].T_S_M, Si = cl_tf_inv(&S), R = cl_tf_mul(&p->T_P_M, &Si);
+	double yaw = atan2(R.r[3], R.r[0]), z[3] = { 0, 0, 1 };
+	cl_tf Rz = cl_tf_from_axis_angle(z, yaw, NULL), T = cl_tf_mul(&Rz, &S);
+	double c2[3];
+	cl_tf_apply(&T, md->com, c2);
+	T.t[0] += c[0] - c2[0];
+	T.t[1] += c[1] - c2[1];
+	p->T_P_M = T;
+	p->where = PART_DROPPED;
+}
+
 static void drop(struct sim *s, double now)
 {
 	struct sim_part *p = &s->parts[s->held];
 	p->T_P_M = held_T_P_M(s, now);
-	p->where = PART_DROPPED;
+	settle(s, p);
 	struct event *e = add_event(s, EV_DROP, now);
 	if (e) {
 		e->part = s->held;
@@ -669,8 +703,8 @@ void sim_update(struct sim *s, double now)
 				s->pallet_left_at = now;
 				s->release_since = -1;
 				for (int i = 0; i < s->n_parts; i++)
-					if (s->parts[i].where == PART_ON_PALLET)
-						s->parts[i].where = PART_GONE;
+					if (s->parts[i].where == PART_ON_PALLET || s->parts[i].where == PART_DROPPED)
+						s->parts[i].where = PART_GONE; /* they leave with the pallet */
 				sync_scene(s);
 				cl_info("cellsim: pallet %d left", s->pallet);
 			}
