@@ -478,7 +478,8 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 			yaws.push_back(y0);
 			yaws.push_back(y0 + M_PI);
 		}
-		int steps = std::max(p.yaw_steps, f.aniso > 1.15 ? 0 : 8);
+		/* a round footprint says nothing about yaw: a finer sweep */
+		int steps = f.aniso > 1.15 ? p.yaw_steps : std::max(3 * p.yaw_steps, 8);
 		if (fragment)
 			steps = std::max(steps, 24); /* a fragment's principal axis says little */
 		for (int k = 0; k < steps; k++)
@@ -889,6 +890,10 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 				ViewCheck vc;
 				view_check(mt.models[c.model], s, c.T, &vc);
 				c.score *= std::min(1.0, vc.coverage() / 0.6) * (1 - vc.see_frac());
+				/* the prior that a part lies on one of its resting faces: a free pose must explain clearly
+				 * more to win (a round part's roll, say, is free to fit the noise) */
+				if (!c.planar)
+					c.score *= 0.97;
 				if (std::fabs(vc.min_z) > p.max_lift_mm + vox)
 					c.score = 0;
 			}

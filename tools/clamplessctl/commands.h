@@ -4,6 +4,7 @@
 #define CLAMPLESSCTL_COMMANDS_H
 
 int cmd_version(int argc, char **argv);
+int cmd_match(int argc, char **argv);
 int cmd_sample(int argc, char **argv);
 int cmd_extract(int argc, char **argv);
 int cmd_stripe(int argc, char **argv);

@@ -14,6 +14,7 @@ struct command {
 
 static const struct command commands[] = {
 	{ "version", cmd_version, "print the version and the backends built in" },
+	{ "match", cmd_match, "find the known parts in a PLY cloud (offline), print the detections as JSON" },
 	{ "sample", cmd_sample, "sample a model mesh to a PLY cloud at a pose, optionally only what a camera sees" },
 	{ "extract", cmd_extract, "find the laser line in a PGM/PNG image, write CSV" },
 	{ "stripe", cmd_stripe, "render a synthetic laser-stripe frame and its truth" },
