@@ -180,6 +180,44 @@ tsan: deps
 	@for t in $(TSAN_TESTS); do echo "== build-tsan/tests/$$t"; \
 	  CL_RINGBUF_ITEMS=2000000 TSAN_OPTIONS="halt_on_error=1" build-tsan/tests/$$t || exit 1; done
 
+# libFuzzer (tests/fuzz/fuzz_<input>.c, one target an outside input), built apart in build-fuzz/ with clang and
+# ASan+UBSan; each runs FUZZ_SECONDS on a copy of its seed corpus (tests/fuzz/corpus/<input>/) and `make fuzz`
+# fails on a crash, a leak, a timeout or a sanitizer report (the input is left in build-fuzz/crashes/).
+# FUZZ=config runs one target only.
+DEB_FUZZ_PKGS := clang-14 libclang-rt-14-dev
+FUZZ_SECONDS ?= 60
+FUZZ_SRC := $(wildcard tests/fuzz/fuzz_*.c)
+FUZZ_NAMES := $(if $(FUZZ),$(FUZZ),$(patsubst tests/fuzz/fuzz_%.c,%,$(FUZZ_SRC)))
+FUZZ_SAN := -fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined
+FUZZ_MAKE := $(MAKE) --no-print-directory BUILD=build-fuzz CC=clang-14 CXX=clang++-14 SAN=1 \
+	SANITIZERS="$(FUZZ_SAN) -fsanitize=fuzzer-no-link"
+.PHONY: deps-fuzz fuzz-build fuzz
+deps-fuzz: deps
+	@missing=$$(for p in $(DEB_FUZZ_PKGS); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q '^install ok installed' || echo $$p; done); \
+	if [ -z "$$missing" ]; then exit 0; fi; \
+	if [ "$$(id -u)" != 0 ]; then echo "missing packages; run as root: apt-get install -y $$missing"; exit 1; fi; \
+	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing
+fuzz-build: deps-fuzz
+	@$(FUZZ_MAKE) build-fuzz/libclampless.a $(patsubst %,build-fuzz/tests/fuzz/fuzz_%.c.o,$(FUZZ_NAMES))
+	@for t in $(FUZZ_NAMES); do \
+	  if [ ! -e build-fuzz/fuzz_$$t ] || [ build-fuzz/tests/fuzz/fuzz_$$t.c.o -nt build-fuzz/fuzz_$$t ] || \
+	     [ build-fuzz/libclampless.a -nt build-fuzz/fuzz_$$t ]; then echo "  LD    build-fuzz/fuzz_$$t"; \
+	    clang++-14 $(FUZZ_SAN) -fsanitize=fuzzer -pthread build-fuzz/tests/fuzz/fuzz_$$t.c.o build-fuzz/libclampless.a \
+	      $(LDLIBS) -o build-fuzz/fuzz_$$t || exit 1; fi; done
+fuzz: fuzz-build
+	@fail=""; for t in $(FUZZ_NAMES); do \
+	  mkdir -p build-fuzz/corpus/$$t build-fuzz/crashes; \
+	  echo "== fuzz_$$t: $(FUZZ_SECONDS) s"; start=$$(date +%s); \
+	  ASAN_OPTIONS=detect_leaks=1:allocator_may_return_null=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
+	  build-fuzz/fuzz_$$t build-fuzz/corpus/$$t tests/fuzz/corpus/$$t -max_total_time=$(FUZZ_SECONDS) \
+	    -timeout=10 -rss_limit_mb=2048 -malloc_limit_mb=1024 -max_len=65536 -print_final_stats=1 \
+	    -artifact_prefix=build-fuzz/crashes/$$t- > build-fuzz/fuzz_$$t.log 2>&1; rc=$$?; \
+	  grep -E '^stat::number_of_executed_units|^#[0-9]+.*DONE' build-fuzz/fuzz_$$t.log | tail -n 2 | sed 's/^/   /'; \
+	  echo "bench: fuzz_$$t_seconds $$(( $$(date +%s) - start )) s"; \
+	  if [ $$rc -ne 0 ]; then fail="$$fail $$t"; grep -E 'ERROR|SUMMARY|runtime error|Test unit written' \
+	    build-fuzz/fuzz_$$t.log | head -n 8 | sed 's/^/   /'; fi; done; \
+	[ -z "$$fail" ] || { echo "fuzz: failed:$$fail (logs build-fuzz/fuzz_*.log, inputs build-fuzz/crashes/)"; exit 1; }
+
 clean:
 	rm -rf build build-san build-bench build-tsan
 
