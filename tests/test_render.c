@@ -144,6 +144,59 @@ static void stripe_on_flat_pallet_lands_on_the_camera_model(void **state)
 	}
 }
 
+/* The image row where the laser's line at height z crosses column u (a line across the columns). */
+static double truth_v(const cl_camera_model *cam, const cl_tf *T_P_L, double z, double u)
+{
+	double n[3] = { T_P_L->r[2], T_P_L->r[5], T_P_L->r[8] };
+	double d = n[0] * T_P_L->t[0] + n[1] * T_P_L->t[1] + n[2] * T_P_L->t[2];
+	double l[3] = { n[1], -n[0], 0 };
+	double X0[3] = { 0, (d - n[2] * z) / n[1], z }, s = 0, uv[2] = { NAN, NAN };
+	for (int it = 0; it < 40; it++) {
+		double X[3] = { X0[0] + s * l[0], X0[1] + s * l[1], z }, X2[3] = { X[0] + 1e-3 * l[0], X[1] + 1e-3 * l[1], z };
+		double uv2[2];
+		cl_camera_project(cam, X, uv);
+		cl_camera_project(cam, X2, uv2);
+		s -= (uv[0] - u) / ((uv2[0] - uv[0]) / 1e-3);
+	}
+	return uv[1];
+}
+
+/* The flange turned 90 degrees about its axis (as the daemon may sweep): the line runs across the image's
+ * columns and the renderer walks columns, splatting down them; extracted per column it lands on the model too. */
+static void stripe_across_the_columns(void **state)
+{
+	(void)state;
+	struct fixture *f = fixture_new(0);
+	f->lp.along_rows = 0;
+	cl_profile_finish(&f->prof);
+	assert_int_equal(cl_profile_init(&f->prof, W), 0);
+	assert_int_equal(cl_renderer_set_scene(f->r, f->scene), 0);
+	const double ys[] = { 40, 130, 220 };
+	for (size_t k = 0; k < 3; k++) {
+		/* x_T along the pallet's y, y_T along its x: the fan spans x, the line lies along x */
+		cl_tf T_P_T = { .r = { 0, 1, 0, 1, 0, 0, 0, 0, -1 }, .t = { 175, ys[k] - 80 - 250 * tan(M_PI / 6), 300 } };
+		cl_tf T = cl_tf_mul(&T_P_T, &T_T_L);
+		assert_int_equal(cl_renderer_render(f->r, &T, 0, f->img, W, NULL), 0);
+		int n = cl_laserline_extract(&f->lp, f->img, W, H, W, &f->prof);
+		assert_true(n > 1500); /* the pallet's 350 mm fill 1555 of the 1600 columns */
+		double se = 0, mx = 0;
+		int cnt = 0;
+		for (uint32_t u = 0; u < W; u++) {
+			if (!(f->prof.pts[u].flags & CL_LINE_FOUND))
+				continue;
+			double e = f->prof.pts[u].pos - truth_v(&f->cam, &T, 0, u);
+			se += e * e;
+			mx = fmax(mx, fabs(e));
+			cnt++;
+		}
+		print_message("line y=%.0f across the columns: %d columns, rms %.4f px, max %.4f px\n", ys[k], cnt,
+			      sqrt(se / cnt), mx);
+		assert_true(sqrt(se / cnt) < 0.01);
+		assert_true(mx < 0.03);
+	}
+	fixture_free(f);
+}
+
 static int row_of_y(const cl_camera_model *cam, double y)
 {
 	double X[3] = { 175, y, 0 }, uv[2];
@@ -405,6 +458,7 @@ int main(void)
 {
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test(stripe_on_flat_pallet_lands_on_the_camera_model),
+		cmocka_unit_test(stripe_across_the_columns),
 		cmocka_unit_test(shadow_and_occlusion_on_a_box),
 		cmocka_unit_test(round_trip_sweep_onto_true_surfaces),
 		cmocka_unit_test(speckle_and_reflections),
