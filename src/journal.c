@@ -142,7 +142,7 @@ int cl_journal_open(const char *path, cl_journal **out, cl_journal_state *state)
 	int fd = open(path, O_RDWR | O_CREAT | O_CLOEXEC, 0640);
 	if (fd < 0)
 		return cl_errorf(-errno, "%s: cannot open journal: %s", path, strerror(errno));
-	off_t good_end;
+	off_t good_end = 0;
 	int64_t n = scan_fd(fd, path, apply_fn, s, &s->torn, &good_end);
 	if (n < 0) {
 		close(fd);
@@ -250,7 +250,7 @@ int64_t cl_journal_read(const char *path, cl_journal_record_fn fn, void *user, u
 	int fd = open(path, O_RDONLY | O_CLOEXEC);
 	if (fd < 0)
 		return cl_errorf(-errno, "%s: cannot open journal: %s", path, strerror(errno));
-	off_t good_end;
+	off_t good_end = 0;
 	int64_t n = scan_fd(fd, path, fn, user, torn, &good_end);
 	close(fd);
 	return n;
