@@ -48,7 +48,7 @@ TEST_HELPERS := $(patsubst %,$(BUILD)/%.o,$(wildcard tests/support/*.c))
 # Kept, not removed as intermediates after a link: a parallel make linking another test still needs them.
 .SECONDARY: $(TEST_HELPERS)
 
-.PHONY: all deps deps-bench check bench run install clean
+.PHONY: all deps deps-bench check bench run demo-extract install clean
 all: $(LIB) $(PROG_BIN) $(TEST_BIN) $(BENCH_BIN)
 
 deps:
@@ -160,6 +160,11 @@ run: deps
 	@$(MAKE) --no-print-directory all
 	@tools/run.sh $(BUILD)
 
+# The laser-line extractor alone, on a synthetic frame with known truth.
+demo-extract: deps
+	@$(MAKE) --no-print-directory all
+	@tools/demo_extract.sh $(BUILD)
+
 install: all
 	install -d $(DESTDIR)$(PREFIX)/bin $(DESTDIR)$(SYSCONFDIR)/clampless $(DESTDIR)$(UNITDIR)
 	install -m 0755 $(PROG_BIN) $(DESTDIR)$(PREFIX)/bin/
@@ -208,12 +213,12 @@ fuzz: fuzz-build
 	@fail=""; for t in $(FUZZ_NAMES); do \
 	  mkdir -p build-fuzz/corpus/$$t build-fuzz/crashes; \
 	  echo "== fuzz_$$t: $(FUZZ_SECONDS) s"; start=$$(date +%s); \
-	  ASAN_OPTIONS=detect_leaks=1:allocator_may_return_null=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
+	  LSAN_OPTIONS=suppressions=tests/fuzz/lsan.supp ASAN_OPTIONS=detect_leaks=1:allocator_may_return_null=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
 	  build-fuzz/fuzz_$$t build-fuzz/corpus/$$t tests/fuzz/corpus/$$t -max_total_time=$(FUZZ_SECONDS) \
 	    -timeout=10 -rss_limit_mb=2048 -malloc_limit_mb=1024 -max_len=65536 -print_final_stats=1 \
 	    -artifact_prefix=build-fuzz/crashes/$$t- > build-fuzz/fuzz_$$t.log 2>&1; rc=$$?; \
 	  grep -E '^stat::number_of_executed_units|^#[0-9]+.*DONE' build-fuzz/fuzz_$$t.log | tail -n 2 | sed 's/^/   /'; \
-	  echo "bench: fuzz_$$t_seconds $$(( $$(date +%s) - start )) s"; \
+	  echo "bench: fuzz_$${t}_seconds $$(( $$(date +%s) - start )) s"; \
 	  if [ $$rc -ne 0 ]; then fail="$$fail $$t"; grep -E 'ERROR|SUMMARY|runtime error|Test unit written' \
 	    build-fuzz/fuzz_$$t.log | head -n 8 | sed 's/^/   /'; fi; done; \
 	[ -z "$$fail" ] || { echo "fuzz: failed:$$fail (logs build-fuzz/fuzz_*.log, inputs build-fuzz/crashes/)"; exit 1; }

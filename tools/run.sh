@@ -1,48 +1,55 @@
 #!/usr/bin/env bash
-# The main job, for now: render a synthetic 1600x1200 laser-stripe frame with a known centre in every column
-# (tilted and bowed, noise, uneven ambient light, a glint brighter than the line, a weaker reflection, a
-# shadow), extract the line with clamplessctl, and print what was found against the truth.
-# Usage: tools/run.sh [BUILD_DIR]   (make run passes it)
+# The main job (make run): the simulated cell. Starts cellsim (a GigE Vision camera and a Modbus robot on
+# loopback) and clamplessd on config/sim.conf, runs a few cycles on random pallets, and prints for each cycle
+# the parts found and placed, their place errors against cellsim's truth, and where the time went; then stops
+# both cleanly.   Usage: tools/run.sh [BUILD_DIR]   (CYCLES=3 SEED=1 PARTS=6 in the environment)
 set -euo pipefail
+# As root, run in a network namespace of our own (its own loopback): the GigE Vision port and Modbus port of
+# this simulated cell cannot collide with another cellsim or camera on this machine.
+if [ -z "${CL_NETNS:-}" ] && [ "$(id -u)" = 0 ] && unshare -n true 2>/dev/null; then
+	exec unshare -n env CL_NETNS=1 bash -c 'ip link set lo up && exec "$0" "$@"' "$0" "$@"
+fi
 build=${1:-build}
-ctl="$build/clamplessctl"
-[ -x "$ctl" ] || { echo "run.sh: $ctl not built (make all)" >&2; exit 1; }
+cycles=${CYCLES:-3}
+seed=${SEED:-1}
+parts=${PARTS:-6}
+for p in cellsim clamplessd clamplessctl; do
+	[ -x "$build/$p" ] || { echo "run.sh: $build/$p is not built (make all)" >&2; exit 1; }
+done
 work=$(mktemp -d /tmp/clampless-run.XXXXXX)
-trap 'rm -rf "$work"' EXIT
+sim_pid=""
+cleanup() {
+	[ -n "$sim_pid" ] && kill -INT "$sim_pid" 2>/dev/null && wait "$sim_pid" 2>/dev/null || true
+	rm -rf "$work"
+}
+trap cleanup EXIT
 
-echo "== synthetic frame: 1600x1200, stripe sigma 2 px (FWHM 4.7), peak 200, noise 2 counts + shot noise,"
-echo "   ambient 5..90 counts, a glint 1.3x the line over columns 300-499, a reflection 0.5x over 900-1099,"
-echo "   a shadow (no line) over columns 1300-1379"
-"$ctl" stripe "$work/frame.png" --truth "$work/truth.csv" --width 1600 --height 1200 \
-	--v0 610.37 --slope 0.09 --curvature 4e-5 --sigma 2 --peak 200 --noise 2 --shot 0.05 \
-	--ambient 5 --ambient-gu 0.03 --ambient-gv 0.03 \
-	--reflection 80:1.3:300:500 --reflection -45:0.5:900:1100 --gap 1300:1380 --seed 7
+echo "== cellsim: $parts parts a pallet, seed $seed"
+# The camera's address: an address of one of this machine's interfaces (GigE Vision control port 3956 on it).
+cam_addr=${CAMERA_ADDRESS:-127.0.0.1}
+"$build/cellsim" --config config/sim.conf --seed "$seed" --parts "$parts" --modbus-port 0 --set sim.camera.address="$cam_addr" \
+	--truth "$work/truth.json" --report "$work/report.json" >"$work/cellsim.out" 2>"$work/cellsim.log" &
+sim_pid=$!
+for _ in $(seq 100); do
+	grep -q '^cellsim: ready' "$work/cellsim.out" 2>/dev/null && break
+	kill -0 "$sim_pid" 2>/dev/null || { cat "$work/cellsim.log" >&2; exit 1; }
+	sleep 0.1
+done
+ready=$(grep '^cellsim: ready' "$work/cellsim.out") || { echo "run.sh: cellsim did not start" >&2; cat "$work/cellsim.log" >&2; exit 1; }
+echo "   $ready"
+port=$(echo "$ready" | sed -n 's/.*modbus=[0-9.]*:\([0-9]*\).*/\1/p')
 
-echo "== clamplessctl extract $work/frame.png --repeat 200 (median time of 200 runs, one core)"
-"$ctl" extract "$work/frame.png" --out "$work/line.csv" --repeat 200 2>&1 | sed "s/^/   /"
+echo "== clamplessd: $cycles cycles"
+CLAMPLESS_LOG=${CLAMPLESS_LOG:-notice} "$build/clamplessd" --config config/sim.conf --cycles "$cycles" \
+	-o modbus.port="$port" -o camera.id="$cam_addr" -o daemon.journal="$work/journal.log" -o daemon.ctl_socket="$work/ctl.sock" \
+	${DAEMON_OPTS:-} 2>&1 | sed 's/^/   /'
+rc=${PIPESTATUS[0]}
 
-# Join truth and result by column; the extractor's "row" is empty where it found no line.
-awk -F, '
-	FNR == 1 { next }
-	FILENAME == ARGV[1] { truth[$1] = $2; next }
-	{
-		t = truth[$1]; n++
-		if (t == "") { if ($2 != "") false_lines++; else empty_ok++; gaps++; next }
-		lines++
-		if ($2 == "") { missed++; next }
-		d = $2 - t; if (d < 0) d = -d
-		ss += d * d; if (d > mx) mx = d; found++
-		if (d > 0.25) wrong++
-		q += $5
-	}
-	END {
-		printf "== result: %d columns; truth has a line in %d, none in %d\n", n, lines, gaps
-		printf "   found %d of %d (missed %d), false lines in the shadow %d of %d\n", found, lines, missed, false_lines, gaps
-		printf "   error vs truth: rms %.4f px, max %.4f px; %d columns off by more than 0.25 px\n", sqrt(ss / found), mx, wrong
-		printf "   mean quality %.0f / 255\n", q / found
-		ok = (missed == 0 && false_lines == 0 && wrong == 0 && sqrt(ss / found) < 0.05)
-		printf "== %s\n", ok ? "OK: every line column found, none invented, sub-pixel error within 0.05 px rms" : "NOT OK"
-		exit ok ? 0 : 1
-	}' "$work/truth.csv" "$work/line.csv"
-echo "   first lines of the CSV:"
-head -4 "$work/line.csv" | sed 's/^/     /'
+kill -INT "$sim_pid" 2>/dev/null || true
+wait "$sim_pid" 2>/dev/null || true
+sim_pid=""
+echo "== cellsim's account (the truth)"
+sed 's/^/   /' "$work/cellsim.out" | grep -v 'cellsim: ready' || true
+echo "== the journal: cycles"
+"$build/clamplessctl" log --journal "$work/journal.log" 2>&1 | sed 's/^/   /' || true
+exit "$rc"
