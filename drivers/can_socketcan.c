@@ -28,6 +28,7 @@ struct cl_can {
 	can_err_mask_t err_mask;
 	bool have_counter;
 	uint16_t last_counter;
+	int64_t rt_off_ns, rt_off_at_ns; /* CLOCK_REALTIME - CLOCK_MONOTONIC, and when it was measured */
 	struct cl_can_stats stats;
 };
 
@@ -300,6 +301,30 @@ static int64_t ts_ns(const struct timespec *t)
 	return (int64_t)t->tv_sec * 1000000000 + t->tv_nsec;
 }
 
+/* CLOCK_REALTIME - CLOCK_MONOTONIC, for carrying the kernel's stamps over. Read between two monotonic readings,
+ * best of three; a measurement is only taken when its bracket is tight or the kept one is a second old, so a
+ * preemption between the clock reads (tens of us to ms on a loaded machine) never makes stamps jump back. */
+static int64_t realtime_offset(struct cl_can *c, int64_t mono_now)
+{
+	int64_t best_b = INT64_MAX, off = 0;
+	for (int i = 0; i < 3; i++) {
+		struct timespec m1, r, m2;
+		clock_gettime(CLOCK_MONOTONIC, &m1);
+		clock_gettime(CLOCK_REALTIME, &r);
+		clock_gettime(CLOCK_MONOTONIC, &m2);
+		int64_t b = ts_ns(&m2) - ts_ns(&m1);
+		if (b < best_b) {
+			best_b = b;
+			off = ts_ns(&r) - (ts_ns(&m1) + ts_ns(&m2)) / 2;
+		}
+	}
+	if (c->rt_off_at_ns == 0 || best_b < 20000 || mono_now - c->rt_off_at_ns > 1000000000) {
+		c->rt_off_ns = off;
+		c->rt_off_at_ns = mono_now;
+	}
+	return c->rt_off_ns;
+}
+
 /* The kernel's rule (net/can/af_can.c): a frame passes a filter when (id & mask) == (filter id & mask). */
 static bool passes(const struct cl_can *c, const struct can_frame *f)
 {
@@ -340,7 +365,7 @@ int cl_can_recv(cl_can *c, struct cl_can_event *ev)
 			return cl_errorf(-CL_EPROTO, "can %s: message of %zd bytes, want %zu (a struct can_frame)",
 					 c->p.ifname, n, sizeof f);
 		}
-		struct timespec mono, real;
+		struct timespec mono;
 		clock_gettime(CLOCK_MONOTONIC, &mono);
 		memset(ev, 0, sizeof *ev);
 		ev->host_ns = ts_ns(&mono);
@@ -348,9 +373,8 @@ int cl_can_recv(cl_can *c, struct cl_can_event *ev)
 			if (cm->cmsg_level == SOL_SOCKET && cm->cmsg_type == SCM_TIMESTAMPNS) {
 				struct timespec k;
 				memcpy(&k, CMSG_DATA(cm), sizeof k);
-				clock_gettime(CLOCK_REALTIME, &real);
-				/* the kernel stamps in CLOCK_REALTIME: carry it over by the clocks' offset now */
-				ev->host_ns = ts_ns(&k) - (ts_ns(&real) - ts_ns(&mono));
+				/* the kernel stamps in CLOCK_REALTIME: carry it over by the clocks' offset */
+				ev->host_ns = ts_ns(&k) - realtime_offset(c, ts_ns(&mono));
 				ev->kernel_ts = true;
 			}
 		}
