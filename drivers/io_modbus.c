@@ -142,6 +142,8 @@ static int garbage(struct mb_io *m, const char *why)
 
 /* --- status ---------------------------------------------------------------------------------------------- */
 
+static bool finite_tf(const cl_tf *T);
+
 /* Decode one status block; a message in `why` and -1 when it breaks the map. */
 static int decode_status(const uint16_t r[CL_IR_COUNT], struct cl_cell_status *st, char *why, size_t n)
 {
@@ -158,6 +160,12 @@ static int decode_status(const uint16_t r[CL_IR_COUNT], struct cl_cell_status *s
 	}
 	if (cl_cellmap_get_pose(r + CL_IR_POSE, "flange pose (IR 12..25)", &st->T_W_T) < 0) {
 		snprintf(why, n, "%s", cl_err_msg());
+		return -1;
+	}
+	/* The bound the client puts on its own targets (check_cmd): a flange 1 km away is a broken peer. */
+	if (!finite_tf(&st->T_W_T)) {
+		snprintf(why, n, "flange pose (IR 12..25) out of range: (%g, %g, %g) mm", st->T_W_T.t[0], st->T_W_T.t[1],
+			 st->T_W_T.t[2]);
 		return -1;
 	}
 	st->state = r[CL_IR_STATE];
