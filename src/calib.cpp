@@ -193,6 +193,14 @@ int cl_calib_load(const char *path, cl_camera_model *out, int pose_optional)
 	} catch (const cv::Exception &e) {
 		return cl_errorf(-CL_EFORMAT, "%s: not a readable FileStorage file: %s", path, e.msg.c_str());
 	}
+	/* fs[key] throws (an abort through this C entry point) when the top level is not a map. */
+	try {
+		if (!fs.root().isMap())
+			return cl_errorf(-CL_EFORMAT, "%s: the top level is not a map of keys (image_width, camera_matrix, ...)",
+					 path);
+	} catch (const cv::Exception &e) {
+		return cl_errorf(-CL_EFORMAT, "%s: not a readable FileStorage file: %s", path, e.msg.c_str());
+	}
 	cl_camera_model m;
 	std::memset(&m, 0, sizeof m);
 	m.T_P_C = cl_tf_identity();
