@@ -1,0 +1,129 @@
+/* Regressions: every input the fuzzers (tests/fuzz/, `make fuzz`) found to crash, leak or misbehave, kept as a
+ * test of what clampless must answer instead. The inputs are inline (the originals, as libFuzzer wrote them, are
+ * in tests/fuzz/regressions/ and seed the fuzzers' corpora too). */
+#include <stdarg.h>
+#include <stddef.h>
+#include <setjmp.h>
+#include <cmocka.h>
+
+/* The Modbus client's status decoding is static: reach it as tests/fuzz/fuzz_modbus.c does. */
+#include "../drivers/io_modbus.c"
+
+#include "clampless/calib.h"
+#include "clampless/config.h"
+#include "clampless/error.h"
+#include "clampless/log.h"
+
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <unistd.h>
+
+/* libconfig 1.5 leaks its scanner's string buffer on a string cut off by a syntax error (see
+ * tests/fuzz/lsan.supp): not ours, so LeakSanitizer (make check SAN=1) is told to ignore it. */
+const char *__lsan_default_suppressions(void);
+const char *__lsan_default_suppressions(void)
+{
+	return "leak:strbuf_append\n";
+}
+
+static char *write_temp(const void *data, size_t n, const char *suffix)
+{
+	char *path = malloc(64);
+	assert_non_null(path);
+	snprintf(path, 64, "/tmp/clampless-regress.XXXXXX%s", suffix);
+	int fd = mkstemps(path, (int)strlen(suffix));
+	assert_true(fd >= 0);
+	assert_int_equal(write(fd, data, n), (ssize_t)n);
+	close(fd);
+	return path;
+}
+
+/* fuzz_calib: a camera file whose top level is not a map made OpenCV throw out of cl_calib_load (an uncaught
+ * C++ exception through a C entry point: abort). Now -CL_EFORMAT naming the file and the fault. */
+static void calib_root_not_map(void **state)
+{
+	(void)state;
+	static const unsigned char crash[] = "%YAML:1.0\n--\0\0\0\0\0" "1.0\n--\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0"
+					     "\0\0\0\0\0\0\0\0\0\0a: [ 1., 2., 3\016 ]\n";
+	static const char seq[] = "%YAML:1.0\n---\n- 1\n- 2\n";
+	static const char scalar[] = "%YAML:1.0\n---\n42\n";
+	const struct {
+		const void *data;
+		size_t n;
+	} cases[] = { { crash, sizeof crash - 1 }, { seq, sizeof seq - 1 }, { scalar, sizeof scalar - 1 } };
+	for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++) {
+		char *path = write_temp(cases[i].data, cases[i].n, ".yml");
+		cl_camera_model m;
+		int rc = cl_calib_load(path, &m, 1);
+		assert_true(rc < 0);
+		assert_non_null(strstr(cl_err_msg(), path));
+		unlink(path);
+		free(path);
+	}
+}
+
+static void put_f32(uint16_t *r, float v)
+{
+	cl_cellmap_put_f32(r, v);
+}
+
+static void status_block(uint16_t r[CL_IR_COUNT], const float pose[7])
+{
+	memset(r, 0, sizeof(uint16_t) * CL_IR_COUNT);
+	r[CL_IR_MAGIC] = CL_CELLMAP_MAGIC;
+	r[CL_IR_VERSION] = CL_CELLMAP_VERSION;
+	r[CL_IR_STATE] = CL_STATE_IDLE;
+	for (int i = 0; i < 7; i++)
+		put_f32(r + CL_IR_POSE + 2 * i, pose[i]);
+}
+
+/* fuzz_modbus: a status block with the flange at z = 3.9e35 mm (finite floats, a unit quaternion) decoded as
+ * a valid pose, although the client refuses to send any target beyond 1e6 mm. Now the block is garbage. */
+static void modbus_status_pose_out_of_range(void **state)
+{
+	(void)state;
+	/* The fuzzer's block, word for word (big-endian registers as on the wire). */
+	static const uint16_t crash[CL_IR_COUNT] = { 17228, 1, 1, 0, 3, 0, 3, 21, 5, 66, 51200, 67, 18432,
+						     67, 38400, 63, 31382, 0, 16256, 16, 0, 0, 0, 0, 0, 0 };
+	struct cl_cell_status st;
+	char why[256];
+	assert_int_equal(decode_status(crash, &st, why, sizeof why), -1);
+	assert_non_null(strstr(why, "out of range"));
+
+	uint16_t r[CL_IR_COUNT];
+	const float far[7] = { 100, 200, 2e6f, 1, 0, 0, 0 };
+	status_block(r, far);
+	assert_int_equal(decode_status(r, &st, why, sizeof why), -1);
+	/* The bound is the client's own: 1e6 mm still decodes, and to the pose sent. */
+	const float edge[7] = { -1e6f, 0, 300, 1, 0, 0, 0 };
+	status_block(r, edge);
+	assert_int_equal(decode_status(r, &st, why, sizeof why), 0);
+	assert_true(st.T_W_T.t[0] == -1e6 && st.T_W_T.t[2] == 300);
+	assert_true(st.state == CL_STATE_IDLE);
+}
+
+/* fuzz_config: a string literal cut off by the end of a line (`mode = "fast"; };` inside an unterminated
+ * `"non = ...`) leaked inside libconfig. clampless must still answer with the file and line. */
+static void config_unterminated_string(void **state)
+{
+	(void)state;
+	static const char text[] = "modbus = { port = 70000; host = 5; };\n"
+				   "daemocnclude \"non = { mode = \"fast\"; };\n";
+	cl_config *cfg = NULL;
+	int rc = cl_config_parse(text, "fuzz.conf", &cfg);
+	assert_true(rc < 0);
+	assert_null(cfg);
+	assert_non_null(strstr(cl_err_msg(), "fuzz.conf:2"));
+}
+
+int main(void)
+{
+	cl_log_set_level(CL_LOG_ERR);
+	const struct CMUnitTest tests[] = {
+		cmocka_unit_test(calib_root_not_map),
+		cmocka_unit_test(modbus_status_pose_out_of_range),
+		cmocka_unit_test(config_unterminated_string),
+	};
+	return cmocka_run_group_tests(tests, NULL, NULL);
+}
