@@ -396,17 +396,17 @@ static bool vote_offset(const RestFace &f, const std::vector<Vec3> &pr, double *
 	if (aw <= 0 || ah <= 0 || (double)aw * ah > 4e6)
 		return false;
 	std::vector<uint16_t> acc((size_t)aw * ah, 0);
-	for (const Vec3 &p : pr)
-		for (int j = 0; j < f.mh; j++)
-			for (int i = 0; i < f.mw; i++) {
-				float h = f.map[(size_t)j * f.mw + i];
-				if (!(std::fabs(h - p[2]) < 1.5f))
-					continue;
-				double ox = p[0] - (f.mx0 + (i + 0.5) * c), oy = p[1] - (f.my0 + (j + 0.5) * c);
-				int ai = (int)((ox - ax0) / c), aj = (int)((oy - ay0) / c);
-				if (ai >= 0 && aj >= 0 && ai < aw && aj < ah)
-					acc[(size_t)aj * aw + ai]++;
-			}
+	const double ic = 1.0 / c;
+	for (const Vec3 &p : pr) {
+		/* only the map cells of this point's height (the cells are sorted by height) */
+		size_t lo = std::lower_bound(f.cz.begin(), f.cz.end(), (float)p[2] - 1.5f) - f.cz.begin();
+		size_t hi = std::upper_bound(f.cz.begin(), f.cz.end(), (float)p[2] + 1.5f) - f.cz.begin();
+		for (size_t k = lo; k < hi; k++) {
+			int ai = (int)((p[0] - f.cx[k] - ax0) * ic), aj = (int)((p[1] - f.cy[k] - ay0) * ic);
+			if (ai >= 0 && aj >= 0 && ai < aw && aj < ah)
+				acc[(size_t)aj * aw + ai]++;
+		}
+	}
 	int best = -1, bi = 0, bj = 0;
 	for (int j = 1; j + 1 < ah; j++)
 		for (int i = 1; i + 1 < aw; i++) {
@@ -491,7 +491,7 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 			if (fragment) {
 				Mat3 Ri = T.R.transpose();
 				pr.clear();
-				size_t want = vote_all ? 240 : 120;
+				size_t want = vote_all ? 160 : 100;
 				for (size_t i = 0; i < region.size(); i += std::max<size_t>(1, region.size() / want))
 					pr.push_back(Ri * Vec3(s.vc[3 * (size_t)region[i]], s.vc[3 * (size_t)region[i] + 1],
 							       s.vc[3 * (size_t)region[i] + 2]));

@@ -77,6 +77,7 @@ struct RestFace {
 	double mx0 = 0, my0 = 0, mcell = 1;
 	int mw = 0, mh = 0, mcells = 0;
 	std::vector<float> map;
+	std::vector<float> cz, cx, cy; /* the defined cells sorted by height: height, centre x, centre y */
 };
 
 struct Model {

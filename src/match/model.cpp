@@ -770,8 +770,20 @@ void model_face_maps(Model &m, double cell)
 				h = (float)p[2];
 		}
 		f.mcells = 0;
-		for (float h : f.map)
-			f.mcells += !std::isnan(h);
+		std::vector<std::pair<float, int>> order;
+		for (size_t i = 0; i < f.map.size(); i++)
+			if (!std::isnan(f.map[i]))
+				order.push_back({ f.map[i], (int)i });
+		f.mcells = (int)order.size();
+		std::sort(order.begin(), order.end());
+		f.cz.clear();
+		f.cx.clear();
+		f.cy.clear();
+		for (const auto &o : order) {
+			f.cz.push_back(o.first);
+			f.cx.push_back((float)(f.mx0 + (o.second % f.mw + 0.5) * cell));
+			f.cy.push_back((float)(f.my0 + (o.second / f.mw + 0.5) * cell));
+		}
 	}
 }
 
