@@ -11,6 +11,7 @@
 #include "clampless/journal.h"
 
 #include <errno.h>
+#include <poll.h>
 #include <pthread.h>
 #include <stdatomic.h>
 #include <stdio.h>
@@ -482,7 +483,8 @@ static void survives_bad_clients(void **state)
 	const char *q = "{\"v\":1,\"cmd\":\"big\",\"args\":{\"bytes\":6000000}}\n";
 	assert_int_equal(cl_ctl_client_send_raw(d, q, strlen(q), 1000), 0);
 	char tmp[1000];
-	sleep_ms(50);
+	struct pollfd pf = { .fd = cl_ctl_client_fd(d), .events = POLLIN };
+	assert_int_equal(poll(&pf, 1, 5000), 1); /* the reply starts coming */
 	assert_true(recv(cl_ctl_client_fd(d), tmp, sizeof tmp, 0) > 0);
 	cl_ctl_close(d);
 	sleep_ms(50);

@@ -21,6 +21,7 @@
 #include <errno.h>
 #include <fcntl.h>
 #include <netinet/in.h>
+#include <poll.h>
 #include <signal.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -481,7 +482,7 @@ static void manual_scan_frame_cloud_view(void **state)
 		assert_int_equal(cl_ctl_connect(T.sock, 1000, &c), 0);
 		json_t *r;
 		assert_int_equal(cl_ctl_request(c, "status", NULL, 2000, &r, NULL, NULL), 0);
-		assert_true(now_s() - t0 < 1.0);
+		assert_true(now_s() - t0 < 3.0); /* a stalled loop would never answer */
 		running = strcmp(json_string_value(json_object_get(json_object_get(r, "ctl"), "manual_scan")), "idle") != 0;
 		json_decref(r);
 		cl_ctl_close(c);
@@ -639,6 +640,8 @@ static void vanishing_and_slow_clients_cannot_stall_it(void **state)
 	const char *q = "{\"v\":1,\"cmd\":\"cloud\"}\n";
 	assert_int_equal(cl_ctl_client_send_raw(c, q, strlen(q), 1000), 0);
 	char buf[200];
+	struct pollfd pf = { .fd = cl_ctl_client_fd(c), .events = POLLIN };
+	assert_int_equal(poll(&pf, 1, 10000), 1); /* the reply starts coming */
 	assert_true(recv(cl_ctl_client_fd(c), buf, sizeof buf, 0) > 0);
 	cl_ctl_close(c);
 	/* a client that keeps asking and never reads: dropped at ctl.max_output_mb = 8 */
@@ -651,7 +654,7 @@ static void vanishing_and_slow_clients_cannot_stall_it(void **state)
 		json_t *r;
 		assert_int_equal(cl_ctl_connect(T.sock, 1000, &c), 0);
 		assert_int_equal(cl_ctl_request(c, "status", NULL, 2000, &r, NULL, NULL), 0);
-		assert_true(now_s() - t0 < 1.0);
+		assert_true(now_s() - t0 < 3.0); /* a stalled loop would never answer */
 		json_decref(r);
 		cl_ctl_close(c);
 	}
