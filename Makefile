@@ -16,7 +16,7 @@ TEST_PKGS := cmocka
 # Debian packages the build and tests need; `make deps` installs the missing ones once.
 DEB_PKGS := build-essential pkg-config libopencv-dev libeigen3-dev libflann-dev liblz4-dev libaravis-dev \
             libusb-1.0-0-dev aravis-tools libmodbus-dev libcmocka-dev libsystemd-dev libconfig-dev \
-            libjansson-dev zlib1g-dev mbpoll iproute2 util-linux
+            libjansson-dev zlib1g-dev mbpoll iproute2 util-linux python3 valgrind
 # Only the comparison benchmarks need PCL (a large install), so only `make bench` asks for it.
 DEB_BENCH_PKGS := libpcl-dev
 
@@ -222,6 +222,18 @@ fuzz: fuzz-build
 	  if [ $$rc -ne 0 ]; then fail="$$fail $$t"; grep -E 'ERROR|SUMMARY|runtime error|Test unit written' \
 	    build-fuzz/fuzz_$$t.log | head -n 8 | sed 's/^/   /'; fi; done; \
 	[ -z "$$fail" ] || { echo "fuzz: failed:$$fail (logs build-fuzz/fuzz_*.log, inputs build-fuzz/crashes/)"; exit 1; }
+
+# The soak (tools/soak.sh): clamplessd on cellsim for SOAK_CYCLES fast cycles under random faults, the daemon
+# killed and restarted; a bench-style report, fails when a must-be-zero figure is not. Not part of `make check`.
+# `make valgrind`: one full cycle of clamplessd under memcheck (same script).
+SOAK_CYCLES ?= 200
+.PHONY: soak valgrind
+soak: deps
+	@$(MAKE) --no-print-directory $(BUILD)/cellsim $(BUILD)/clamplessd
+	@SOAK_CYCLES=$(SOAK_CYCLES) tools/soak.sh $(BUILD)
+valgrind: deps
+	@$(MAKE) --no-print-directory $(BUILD)/cellsim $(BUILD)/clamplessd
+	@tools/soak.sh --valgrind $(BUILD)
 
 clean:
 	rm -rf build build-san build-bench build-tsan
