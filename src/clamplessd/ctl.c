@@ -13,10 +13,12 @@
 #include <stdarg.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 
 #define TICK_MS 50
 #define FRAME_WAITERS 8
 #define SNAP_EVERY_NS 250000000 /* while sweeping, keep a copy of a scanned frame this fresh */
+#define JOURNAL_READ_MAX (64LL << 20) /* `log` reads at most this much journal on the loop */
 
 enum manual_scan { MS_IDLE, MS_GOTO, MS_SWEEP, MS_SETTLE, MS_DRAIN, MS_MATCH };
 static const char *const ms_names[] = { "idle", "goto", "sweep", "settle", "drain", "match" };
@@ -497,6 +499,9 @@ static json_t *status_json(struct ctl *c)
 				 ms_between(t->t_sweep_start, t->t_sweep_end), "match_ms", t->match_ms, "robot_ms",
 				 (double)t->robot_ns / 1e6, "first_target_ms", ms_between(t->t_sweep_end, t->t_first_target),
 				 "total_ms", ms_between(t->t_begin, t->t_end ? t->t_end : 0));
+	json_object_set_new(last, "dropped",
+			    json_pack("{s:i, s:i, s:i, s:i}", "no_line", (int)t->dropped.no_line, "invalid", (int)t->dropped.invalid,
+				      "grazing", (int)t->dropped.grazing, "outside", (int)t->dropped.outside));
 	if (c->detections) {
 		json_object_set_new(last, "detections",
 				    json_integer((json_int_t)json_array_size(json_object_get(c->detections, "detections"))));
@@ -639,6 +644,13 @@ static int handle(cl_ctl_server *s, uint64_t conn, const cl_ctl_peer *peer, cons
 		long long n;
 		if (cl_ctl_args_check(req, known) < 0 || cl_ctl_arg_int(req, "cycles", 3, 1, 1000, &n) < 0)
 			return bad_args(c, conn, req);
+		/* the tail is read on the loop's thread: a journal of years is for the file reader, not the daemon */
+		struct stat sb;
+		if (d->journal_path && stat(d->journal_path, &sb) == 0 && sb.st_size > JOURNAL_READ_MAX)
+			return cl_ctl_send_error(s, conn, req->id, CL_CTL_ERR_BUSY,
+						 "journal %s is %lld MB: read it directly (clamplessctl log --journal %s)",
+						 d->journal_path, (long long)(sb.st_size >> 20), d->journal_path),
+			       0;
 		uint32_t torn = 0;
 		json_t *recs = d->journal_path ? cl_ctl_journal_tail(d->journal_path, (int)n, &torn) : NULL;
 		if (!recs)
