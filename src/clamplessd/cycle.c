@@ -146,7 +146,7 @@ static int move_progress(struct daemon *d)
 		return 1;
 	if (d->move_unsure) {
 		if (d->st.ack_seq != d->move_seq) {
-			/* it never arrived: the same command again (same seq by the handshake, so never twice) */
+			/* it never arrived: send it again (the driver numbers it anew; the robot runs a number at most once) */
 			int rc = cl_cell_io_send(d->io, &d->move_cmd, &d->move_seq);
 			if (rc == -CL_EREFUSED) {
 				d->move_active = false;
@@ -432,20 +432,24 @@ static void send_reset(struct daemon *d)
 
 static void feed_pose(struct daemon *d)
 {
-	/* The robot's clock, unwrapped to 64 bits and mapped onto ours by the lower envelope of (robot, arrival
-	 * - rtt/2) pairs: the pose was sampled within the request's round trip. */
-	if (d->st.robot_ms < d->robot_ms_last && d->robot_ms_last - d->st.robot_ms > 0x80000000u)
-		d->robot_ms_high += (int64_t)1 << 32; /* the u32 millisecond clock wrapped (every 49 days) */
-	d->robot_ms_last = d->st.robot_ms;
-	int64_t robot_ns = (d->robot_ms_high + d->st.robot_ms) * 1000000;
+	/* The pose was sampled within the request's round trip: its middle is the sample's time when the robot
+	 * samples on request (daemon.pose_time = "arrival"). A controller that publishes poses on its own cycle
+	 * stamps them with its millisecond clock ("robot_clock"): that clock, unwrapped to 64 bits, is mapped onto
+	 * ours by the lower envelope of (robot clock, round-trip middle) pairs. */
 	int64_t mid = d->st.host_ns - d->st.rtt_ns / 2;
-	if (cl_clocksync_add(d->robot_clock, robot_ns, mid) < 0)
-		cl_posesync_reset(d->poses); /* the robot clock jumped back: old samples must not bridge it */
-	int64_t host;
-	if (cl_clocksync_to_host(d->robot_clock, robot_ns, &host) < 0)
-		host = mid;
-	else
-		host += 500000; /* whole-millisecond stamps: the sample lies on average half a tick after its stamp */
+	int64_t host = mid;
+	if (d->pose_time_robot_clock) {
+		if (d->st.robot_ms < d->robot_ms_last && d->robot_ms_last - d->st.robot_ms > 0x80000000u)
+			d->robot_ms_high += (int64_t)1 << 32; /* the u32 millisecond clock wrapped (every 49 days) */
+		d->robot_ms_last = d->st.robot_ms;
+		int64_t robot_ns = (d->robot_ms_high + d->st.robot_ms) * 1000000;
+		if (cl_clocksync_add(d->robot_clock, robot_ns, mid) < 0)
+			cl_posesync_reset(d->poses); /* the robot clock jumped back: old samples must not bridge it */
+		if (cl_clocksync_to_host(d->robot_clock, robot_ns, &host) < 0)
+			host = mid;
+		else
+			host += 500000; /* whole-millisecond stamps: the sample lies on average half a tick after its stamp */
+	}
 	cl_posesync_push(d->poses, host, &d->st.T_W_T);
 }
 

@@ -126,6 +126,7 @@ struct daemon {
 	cl_match_params match_params;
 	cl_posesync *poses;
 	cl_clocksync *robot_clock;
+	bool pose_time_robot_clock; /* daemon.pose_time: stamp poses by the robot's clock, not their arrival */
 	uint32_t robot_ms_last;
 	int64_t robot_ms_high;
 	const char *journal_path;

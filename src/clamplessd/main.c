@@ -112,7 +112,7 @@ static int load_settings(struct daemon *d)
 {
 	static const char *const known[] = { "recipe", "journal", "cycles", "poll_ms", "settle_ms", "vacuum_timeout_ms",
 					      "motion_timeout_ms", "move_speed_mm_s", "approach_speed_mm_s", "ring_slots",
-					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", "ctl_socket",
+					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", "ctl_socket", "pose_time",
 					      "ctl_group", NULL };
 	int rc;
 	if ((rc = cl_config_check_keys(d->cfg, "daemon", known)) < 0)
@@ -163,6 +163,11 @@ static int load_settings(struct daemon *d)
 	if ((rc = cl_config_int(d->cfg, "daemon.rt_priority", 0, 0, 99, &v)) < 0)
 		return rc;
 	d->acq.rt_priority = (int)v;
+	static const char *const pose_times[] = { "arrival", "robot_clock", NULL };
+	int pose_time;
+	if ((rc = cl_config_enum(d->cfg, "daemon.pose_time", pose_times, 1, &pose_time)) < 0)
+		return rc;
+	d->pose_time_robot_clock = pose_time == 1;
 	const char *scan_dir;
 	if ((rc = cl_config_string(d->cfg, "daemon.scan_dir", "", &scan_dir)) < 0)
 		return rc;
