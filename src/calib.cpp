@@ -27,6 +27,13 @@ int read_matrix(const cv::FileStorage &fs, const char *path, const char *key, cv
 		return cl_errorf(-CL_ENOTFOUND, "%s: missing key %s", path, key);
 	cv::Mat m;
 	try {
+		/* OpenCV allocates rows x cols before it reads the data: a lying size is gigabytes. Ours are <= 4x4 or
+		 * 1x14 / 14x1. */
+		cv::FileNode nr = n["rows"], nc = n["cols"];
+		if (!n.isMap() || !nr.isInt() || !nc.isInt() || (int)nr < 1 || (int)nc < 1 || (int)nr > 16 ||
+		    (int)nc > 16)
+			return cl_errorf(-CL_EFORMAT, "%s: %s: expected an !!opencv-matrix with rows and cols in 1..16", path,
+					 key);
 		n >> m;
 	} catch (const cv::Exception &e) {
 		return cl_errorf(-CL_EFORMAT, "%s: %s: not a matrix (%s)", path, key, e.msg.c_str());
