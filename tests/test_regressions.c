@@ -24,7 +24,7 @@
 const char *__lsan_default_suppressions(void);
 const char *__lsan_default_suppressions(void)
 {
-	return "leak:strbuf_append\n";
+	return "leak:strbuf_append\nleak:libconfig_yylex\n";
 }
 
 static char *write_temp(const void *data, size_t n, const char *suffix)
@@ -115,6 +115,27 @@ static void config_unterminated_string(void **state)
 	assert_true(rc < 0);
 	assert_null(cfg);
 	assert_non_null(strstr(cl_err_msg(), "fuzz.conf:2"));
+	/* a run of quotes: libconfig's lexer leaked a token's copy */
+	assert_true(cl_config_parse("\"\"\"\"\"\"\"\"\"\"\"\"\"\"\n", "quotes.conf", &cfg) < 0);
+	assert_null(cfg);
+	assert_non_null(strstr(cl_err_msg(), "quotes.conf:"));
+}
+
+/* fuzz_calib: a matrix whose rows field is garbage read as a huge count: OpenCV allocated rows x cols (16 GB)
+ * before reading the three numbers of data. Now refused before OpenCV decodes the matrix. */
+static void calib_matrix_size_lies(void **state)
+{
+	(void)state;
+	static const char yml[] = "%YAML:1.0\n---\nimage_width: 10\nimage_height: 10\n"
+				  "camera_matrix: !!opencv-matrix\n   rows: 2000000000\n   cols: 3\n   dt: d\n"
+				  "   data: [ 1., 2., 3. ]\n";
+	char *path = write_temp(yml, sizeof yml - 1, ".yml");
+	cl_camera_model m;
+	assert_int_equal(cl_calib_load(path, &m, 1), -CL_EFORMAT);
+	assert_non_null(strstr(cl_err_msg(), "camera_matrix"));
+	assert_non_null(strstr(cl_err_msg(), "rows and cols"));
+	unlink(path);
+	free(path);
 }
 
 int main(void)
@@ -122,6 +143,7 @@ int main(void)
 	cl_log_set_level(CL_LOG_ERR);
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test(calib_root_not_map),
+		cmocka_unit_test(calib_matrix_size_lies),
 		cmocka_unit_test(modbus_status_pose_out_of_range),
 		cmocka_unit_test(config_unterminated_string),
 	};
