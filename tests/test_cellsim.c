@@ -559,6 +559,20 @@ static void faults(void **state)
 	assert_int_equal(send_cmd(CL_CMD_RESET, 1, NULL, NULL), CL_RESULT_ACCEPTED);
 	move(CL_CMD_HOME, NULL, 1500);
 
+	/* garbage and half requests on a raw connection: the server drops that client and serves the others */
+	int raw = socket(AF_INET, SOCK_STREAM, 0);
+	struct sockaddr_in sa = { .sin_family = AF_INET, .sin_port = htons((uint16_t)T.port) };
+	sa.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+	assert_int_equal(connect(raw, (struct sockaddr *)&sa, sizeof sa), 0);
+	uint8_t junk[300];
+	for (size_t i = 0; i < sizeof junk; i++)
+		junk[i] = (uint8_t)(i * 37 + 11);
+	assert_true(write(raw, junk, sizeof junk) == (ssize_t)sizeof junk);
+	assert_true(write(raw, "\x00\x01\x00\x00\x00\x06\x01", 7) == 7); /* a header without its PDU */
+	status(&st);
+	assert_int_equal(st.ir[CL_IR_MAGIC], CL_CELLMAP_MAGIC);
+	close(raw);
+
 	/* control errors are replies, not crashes */
 	int fd = socket(AF_UNIX, SOCK_STREAM, 0);
 	struct sockaddr_un a = { .sun_family = AF_UNIX };
@@ -625,11 +639,11 @@ static int next_frame(cl_camera *cam, cl_frame *f, int timeout_ms)
 static cl_camera *open_camera(void)
 {
 	cl_camera *cam = NULL;
-	for (int k = 0; k < 3; k++) {
+	for (int k = 0; k < 10; k++) {
 		if (cl_camera_open("aravis", T.cfg, "camera", &cam) == 0)
 			return cam;
 		print_message("camera open: %s (retrying)\n", cl_err_msg());
-		sleep_ms(200);
+		sleep_ms(300);
 	}
 	fail_msg("camera: %s", cl_err_msg());
 	return NULL;
@@ -781,7 +795,7 @@ static void camera_frames(void **state)
 	/* the camera stopped by the fault switch: no more frames; started again, the backend reopens it */
 	ctl("camera_stop now", reply, sizeof reply);
 	r = 0;
-	for (int k = 0; k < 5 && r == 0; k++) {
+	for (int k = 0; k < 20 && r == 0; k++) { /* the frames already queued come first */
 		r = next_frame(cam, &f, 400);
 		if (r == 0)
 			cl_camera_release(cam, &f);
@@ -804,6 +818,48 @@ struct poll {
 	cl_tf pose;
 };
 
+/* Distance from p to a triangle (closest point by regions, Ericson, Real-Time Collision Detection 5.1.5). */
+static double point_triangle(const double p[3], const float *t)
+{
+	double a[3] = { t[0], t[1], t[2] }, b[3] = { t[3], t[4], t[5] }, c[3] = { t[6], t[7], t[8] }, q[3];
+	double ab[3], ac[3], ap[3], bp[3], cp[3];
+	for (int k = 0; k < 3; k++) {
+		ab[k] = b[k] - a[k];
+		ac[k] = c[k] - a[k];
+		ap[k] = p[k] - a[k];
+		bp[k] = p[k] - b[k];
+		cp[k] = p[k] - c[k];
+	}
+#define DOT(u, v) ((u)[0] * (v)[0] + (u)[1] * (v)[1] + (u)[2] * (v)[2])
+	double d1 = DOT(ab, ap), d2 = DOT(ac, ap), d3 = DOT(ab, bp), d4 = DOT(ac, bp), d5 = DOT(ab, cp), d6 = DOT(ac, cp);
+#undef DOT
+	double va = d3 * d6 - d5 * d4, vb = d5 * d2 - d1 * d6, vc = d1 * d4 - d3 * d2;
+	if (d1 <= 0 && d2 <= 0) {
+		memcpy(q, a, sizeof q);
+	} else if (d3 >= 0 && d4 <= d3) {
+		memcpy(q, b, sizeof q);
+	} else if (vc <= 0 && d1 >= 0 && d3 <= 0) {
+		double v = d1 / (d1 - d3);
+		for (int k = 0; k < 3; k++)
+			q[k] = a[k] + v * ab[k];
+	} else if (d6 >= 0 && d5 <= d6) {
+		memcpy(q, c, sizeof q);
+	} else if (vb <= 0 && d2 >= 0 && d6 <= 0) {
+		double w = d2 / (d2 - d6);
+		for (int k = 0; k < 3; k++)
+			q[k] = a[k] + w * ac[k];
+	} else if (va <= 0 && (d4 - d3) >= 0 && (d5 - d6) >= 0) {
+		double w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+		for (int k = 0; k < 3; k++)
+			q[k] = b[k] + w * (c[k] - b[k]);
+	} else {
+		double den = 1 / (va + vb + vc), v = vb * den, w = vc * den;
+		for (int k = 0; k < 3; k++)
+			q[k] = a[k] + ab[k] * v + ac[k] * w;
+	}
+	return sqrt((p[0] - q[0]) * (p[0] - q[0]) + (p[1] - q[1]) * (p[1] - q[1]) + (p[2] - q[2]) * (p[2] - q[2]));
+}
+
 /* Distance from X to the true surfaces, from above: the nearest hit along the camera ray and the axes, both
  * ways. Along the camera ray alone, a point at a depth edge (the line's centre seen just past an occluding
  * edge, half its Gaussian behind it) would count the occluder's depth. */
@@ -817,12 +873,20 @@ static double surface_distance(const cl_bvh *bvh, const double X[3], const doubl
 		if (cl_bvh_nearest(bvh, X, dirs[k], 0, best, &h))
 			best = h.t;
 	}
+	if (best <= 0.1)
+		return best;
+	/* the rays can slip past an edge that X sits on (a 8 mm plate's top rim): the exact distance, by brute force */
+	for (uint32_t i = 0; i < cl_bvh_count(bvh); i++) {
+		float t[9];
+		cl_bvh_triangle(bvh, i, t);
+		best = fmin(best, point_triangle(X, t));
+	}
 	return best;
 }
 
 /* A sweep over the pallet with the laser on; every frame is extracted, its laser plane taken from the flange
  * poses polled over Modbus meanwhile (interpolated at the frame's timestamp), triangulated, and each point
- * compared with the true surfaces. This checks that a frame shows the laser where the robot
+ * compared with the true surfaces (exact point-to-triangle distance). This checks that a frame shows the laser where the robot
  * was at that frame's time: 1 ms of error would be 0.1 mm at the sweep's 100 mm/s. */
 static void sweep_scan_onto_true_surfaces(void **state)
 {

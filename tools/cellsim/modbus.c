@@ -261,6 +261,9 @@ int modbus_server_start(struct sim *s, int port, int *bound_port)
 	srv.ctx = modbus_new_tcp("127.0.0.1", port);
 	if (!srv.ctx)
 		return cl_errorf(-CL_EIO, "modbus_new_tcp: %s", modbus_strerror(errno));
+	/* a client that sends half a request must not hold the server (and so the simulation) up for long */
+	modbus_set_byte_timeout(srv.ctx, 0, 100000);
+	modbus_set_indication_timeout(srv.ctx, 0, 100000);
 	srv.map = modbus_mapping_new_start_address(0, CL_COIL_COUNT, 0, CL_DI_COUNT, 0, CL_HR_COUNT, 0, CL_IR_COUNT);
 	if (!srv.map)
 		return cl_errorf(-ENOMEM, "modbus mapping: %s", modbus_strerror(errno));
