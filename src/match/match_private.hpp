@@ -5,7 +5,11 @@
 
 #include "clampless/match.h"
 
+/* Eigen 3.4's AVX/AVX-512 bfloat16 paths have unused variables: -march=native (the bench build) would stop on them */
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wunused-variable"
 #include <Eigen/Dense>
+#pragma GCC diagnostic pop
 
 #include <cmath>
 #include <cstdint>
