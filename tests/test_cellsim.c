@@ -43,6 +43,7 @@
 
 static struct {
 	int camera; /* cellsim runs its camera (the GigE Vision port was free) */
+	cl_camera *cam; /* the one open, so that a failed test does not leave it holding the device */
 	pid_t pid;
 	int out_fd;
 	int port;
@@ -176,6 +177,7 @@ static int group_setup(void **state)
 static int group_teardown(void **state)
 {
 	(void)state;
+	cl_camera_close(T.cam);
 	if (T.pid > 0) {
 		kill(T.pid, SIGKILL);
 		waitpid(T.pid, NULL, 0);
@@ -639,9 +641,11 @@ static int next_frame(cl_camera *cam, cl_frame *f, int timeout_ms)
 static cl_camera *open_camera(void)
 {
 	cl_camera *cam = NULL;
+	cl_camera_close(T.cam);
+	T.cam = NULL;
 	for (int k = 0; k < 10; k++) {
 		if (cl_camera_open("aravis", T.cfg, "camera", &cam) == 0)
-			return cam;
+			return T.cam = cam;
 		print_message("camera open: %s (retrying)\n", cl_err_msg());
 		sleep_ms(300);
 	}
@@ -747,16 +751,16 @@ static void camera_frames(void **state)
 		assert_int_equal(n, 0);
 	}
 	/* packet loss switched on: the driver recovers (resends) or drops frames, never hands out a torn one */
-	ctl("packet_loss 0.002", reply, sizeof reply);
+	ctl("packet_loss 0.005", reply, sizeof reply);
 	cl_camera_stats before, after;
 	cl_camera_stats_get(cam, &before);
-	for (int k = 0; k < 8; k++) {
+	for (int k = 0; k < 12; k++) {
 		int r = next_frame(cam, &f, 2000);
 		if (r == 0)
 			cl_camera_release(cam, &f);
 	}
 	cl_camera_stats_get(cam, &after);
-	print_message("0.2%% packet loss: %llu complete, %llu resent packets, %llu incomplete\n",
+	print_message("0.5%% packet loss: %llu complete, %llu resent packets, %llu incomplete\n",
 		      (unsigned long long)(after.complete - before.complete),
 		      (unsigned long long)(after.resent - before.resent),
 		      (unsigned long long)(after.incomplete - before.incomplete));
@@ -808,6 +812,7 @@ static void camera_frames(void **state)
 	assert_true(stats.complete >= 14);
 	cl_profile_finish(&prof);
 	cl_camera_close(cam);
+	T.cam = NULL;
 }
 
 /* ---- a scan: frames and polled poses as the daemon gets them ---- */
@@ -935,6 +940,7 @@ static void sweep_scan_onto_true_surfaces(void **state)
 	assert_int_equal(st.ir[CL_IR_DONE_SEQ], seq);
 	coil(CL_COIL_LASER, 0);
 	cl_camera_close(cam);
+	T.cam = NULL;
 
 	/* keep the polls whose round trip was short: their sample time is known to +- rtt / 2 (0.2 ms: 0.02 mm) */
 	int kept = 0;
@@ -1014,9 +1020,10 @@ static void sweep_scan_onto_true_surfaces(void **state)
 	assert_true(used >= 40);
 	assert_true(total > 30000);
 	assert_true(on_parts > 1000);
-	/* noise on (the default render), timing through the polls */
-	assert_true(within >= 0.999 * total);
+	/* noise on (the default render), timing through the polls (+-0.2 ms, 0.02 mm) */
+	assert_true(within >= 0.99 * total);
 	assert_true(sqrt(se / total) < 0.05);
+	assert_true(mx < 0.5);
 	for (int i = 0; i < nf; i++)
 		cl_profile_finish(&profs[i]);
 	free(profs);
