@@ -238,4 +238,4 @@ valgrind: deps
 clean:
 	rm -rf build build-san build-bench build-tsan
 
--include $(CORE_OBJ:.o=.d) $(wildcard $(BUILD)/tests/*.d $(BUILD)/tools/*/*.d $(BUILD)/src/*/*.d)
+-include $(CORE_OBJ:.o=.d) $(wildcard $(BUILD)/tests/*.d $(BUILD)/tests/fuzz/*.d $(BUILD)/tools/*/*.d $(BUILD)/src/*/*.d)

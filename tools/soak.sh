@@ -164,6 +164,7 @@ wait_state() {
 declare -A injected recovered
 kinds=(packet_loss camera_stop drop_modbus vacuum_loss stall daemon_kill)
 for k in "${kinds[@]}"; do injected[$k]=0; recovered[$k]=0; done
+bag=()
 
 inject() {
 	local kind=$1 before; before=$(jcount cycle_end)
@@ -229,9 +230,13 @@ while [ "$(jcount cycle_end)" -lt "$cycles" ]; do
 		sleep 0.2
 	done
 	[ "$(jcount cycle_end)" -ge "$cycles" ] && break
-	# Random kind; a kill is picked half as often as the others, so a run lasts long enough to measure.
-	r=$((RANDOM % 11))
-	kind=${kinds[$((r / 2 < 5 ? r / 2 : 5))]}
+	# Every kind once a round, in a random order, so that a short soak sees them all.
+	if [ ${#bag[@]} -eq 0 ]; then
+		bag=("${kinds[@]}")
+		for ((i = ${#bag[@]} - 1; i > 0; i--)); do j=$((RANDOM % (i + 1))); t=${bag[$i]}; bag[$i]=${bag[$j]}; bag[$j]=$t; done
+	fi
+	kind=${bag[0]}
+	bag=("${bag[@]:1}")
 	injected[$kind]=$((injected[$kind] + 1))
 	if inject "$kind"; then recovered[$kind]=$((recovered[$kind] + 1)); else
 		echo "soak: no cycle finished within ${recover_s} s after $kind" >&2; fi
