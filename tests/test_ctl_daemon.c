@@ -428,16 +428,16 @@ static void manual_mode_gates_motion_and_outputs(void **state)
 	char out[8192];
 	assert_int_equal(ctl(out, sizeof out, "scan"), 1);
 	assert_non_null(strstr(out, "manual mode"));
-	assert_int_equal(ctl(out, sizeof out, "cellio set laser on"), 1);
+	assert_int_equal(ctl(out, sizeof out, "io set laser on"), 1);
 	assert_non_null(strstr(out, "not_manual"));
-	assert_int_equal(ctl(out, sizeof out, "cellio set warp_drive on"), 1);
-	assert_int_equal(ctl(out, sizeof out, "cellio set laser maybe"), 2);
+	assert_int_equal(ctl(out, sizeof out, "io set warp_drive on"), 1);
+	assert_int_equal(ctl(out, sizeof out, "io set laser maybe"), 2);
 	assert_int_equal(ctl(out, sizeof out, "mode manual"), 0);
 	assert_non_null(strstr(out, "manual"));
-	assert_int_equal(ctl(out, sizeof out, "cellio set conveyor on"), 0);
-	json_t *io = ctl_json("cellio --json%s", "");
+	assert_int_equal(ctl(out, sizeof out, "io set conveyor on"), 0);
+	json_t *io = ctl_json("io --json%s", "");
 	json_decref(io);
-	assert_int_equal(ctl(out, sizeof out, "cellio set conveyor off"), 0);
+	assert_int_equal(ctl(out, sizeof out, "io set conveyor off"), 0);
 	/* e-stop still pressed: a reset is refused, a scan too */
 	assert_int_equal(ctl(out, sizeof out, "reset"), 1);
 	assert_non_null(strstr(out, "e-stop"));
@@ -451,7 +451,7 @@ static void manual_mode_gates_motion_and_outputs(void **state)
 	double t0 = now_s();
 	bool ready = false;
 	while (!ready && now_s() - t0 < 5) {
-		json_t *j = ctl_json("cellio --json%s", "");
+		json_t *j = ctl_json("io --json%s", "");
 		ready = json_is_true(json_object_get(json_object_get(j, "inputs"), "robot_ready"));
 		json_decref(j);
 		if (!ready)

@@ -1,4 +1,4 @@
-/* clamplessctl cellio: the cell's inputs and outputs; in manual mode, switch an output. */
+/* clamplessctl io: the cell's inputs and outputs; in manual mode, switch an output. */
 #include "commands.h"
 #include "daemon_client.h"
 
@@ -7,8 +7,8 @@
 
 static void usage(FILE *f)
 {
-	fprintf(f, "usage: clamplessctl cellio [--json] [--socket PATH]\n"
-		   "       clamplessctl cellio set OUTPUT on|off [--socket PATH]\n"
+	fprintf(f, "usage: clamplessctl io [--json] [--socket PATH]\n"
+		   "       clamplessctl io set OUTPUT on|off [--socket PATH]\n"
 		   "  the cell's I/O through the daemon (`clamplessctl io` talks to Modbus directly, for commissioning).\n"
 		   "  without arguments: the inputs (vacuum_ok, pallet_in_pos, robot_ready, fault, estop), the outputs\n"
 		   "  and the robot's state, from the daemon's last poll.\n"
@@ -38,13 +38,13 @@ int cmd_cellio(int argc, char **argv)
 			usage(stdout);
 			return EXIT_OK;
 		}
-		int t = dc_opt(&o, "cellio", argc, argv, &i);
+		int t = dc_opt(&o, "io", argc, argv, &i);
 		if (t < 0)
 			return EXIT_USAGE;
 		if (t)
 			continue;
 		if (argv[i][0] == '-' || n_pos == 3) {
-			fprintf(stderr, "clamplessctl cellio: unexpected argument '%s'\n", argv[i]);
+			fprintf(stderr, "clamplessctl io: unexpected argument '%s'\n", argv[i]);
 			usage(stderr);
 			return EXIT_USAGE;
 		}
@@ -52,7 +52,7 @@ int cmd_cellio(int argc, char **argv)
 	}
 	if (n_pos == 0) {
 		json_t *r = NULL;
-		int rc = dc_request(&o, "cellio", "io", NULL, &r, NULL, NULL);
+		int rc = dc_request(&o, "io", "io", NULL, &r, NULL, NULL);
 		if (rc != EXIT_OK)
 			return rc;
 		if (o.json) {
@@ -71,12 +71,12 @@ int cmd_cellio(int argc, char **argv)
 		return EXIT_OK;
 	}
 	if (n_pos != 3 || strcmp(pos[0], "set") || (strcmp(pos[2], "on") && strcmp(pos[2], "off"))) {
-		fprintf(stderr, "clamplessctl cellio: expected 'cellio set OUTPUT on|off'\n");
+		fprintf(stderr, "clamplessctl io: expected 'io set OUTPUT on|off'\n");
 		usage(stderr);
 		return EXIT_USAGE;
 	}
 	json_t *r = NULL;
-	int rc = dc_request(&o, "cellio", "io_set", json_pack("{s:s, s:b}", "output", pos[1], "on", !strcmp(pos[2], "on")), &r,
+	int rc = dc_request(&o, "io", "io_set", json_pack("{s:s, s:b}", "output", pos[1], "on", !strcmp(pos[2], "on")), &r,
 			    NULL, NULL);
 	if (rc != EXIT_OK)
 		return rc;

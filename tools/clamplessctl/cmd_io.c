@@ -1,4 +1,4 @@
-/* clamplessctl io: talk to the cell's Modbus server directly (not through the daemon): status, a pose stream,
+/* clamplessctl modbus: talk to the cell's Modbus server directly (not through the daemon): status, a pose stream,
  * motions, outputs. For commissioning a cell and for looking at cellsim; never while the daemon drives the
  * same robot (two clients would share one sequence space: safe, but confusing). */
 #include "commands.h"
@@ -16,7 +16,7 @@
 static void usage(FILE *f)
 {
 	fprintf(f,
-		"usage: clamplessctl io [--config FILE] [--section NAME] [--port P] [--timeout MS] COMMAND\n"
+		"usage: clamplessctl modbus [--config FILE] [--section NAME] [--port P] [--timeout MS] COMMAND\n"
 		"  status                          one poll: state, sequence numbers, inputs, outputs, flange pose\n"
 		"  watch [N]                       N polls (default 100) at the configured poll_hz, one line each\n"
 		"  linear|to X Y Z QW QX QY QZ [SPEED]   MOVE_LINEAR / MOVE_TO the flange pose T_W_T (mm), wait\n"
@@ -45,13 +45,13 @@ static int parse_pose(char **v, cl_tf *out)
 		char *end;
 		x[i] = strtod(v[i], &end);
 		if (*end || !isfinite(x[i])) {
-			fprintf(stderr, "clamplessctl io: '%s' is not a number\n", v[i]);
+			fprintf(stderr, "clamplessctl modbus: '%s' is not a number\n", v[i]);
 			return -1;
 		}
 	}
 	double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
 	if (fabs(n - 1.0) > 1e-3) {
-		fprintf(stderr, "clamplessctl io: quaternion norm %.6f is not 1\n", n);
+		fprintf(stderr, "clamplessctl modbus: quaternion norm %.6f is not 1\n", n);
 		return -1;
 	}
 	cl_quat q = { x[3] / n, x[4] / n, x[5] / n, x[6] / n };
@@ -64,7 +64,7 @@ static int parse_speed(const char *s, double *out)
 	char *end;
 	*out = strtod(s, &end);
 	if (*end || !(*out > 0)) {
-		fprintf(stderr, "clamplessctl io: speed '%s' must be a number > 0 (mm/s)\n", s);
+		fprintf(stderr, "clamplessctl modbus: speed '%s' must be a number > 0 (mm/s)\n", s);
 		return -1;
 	}
 	return 0;
@@ -123,10 +123,10 @@ static int run(cl_cell_io *io, int argc, char **argv, int timeout_ms)
 		for (int i = 0; i < CL_OUT_COUNT; i++)
 			if (!strcmp(argv[1], names[i]))
 				return cl_cell_io_set_output(io, (enum cl_cell_output)i, !strcmp(argv[2], "on"));
-		fprintf(stderr, "clamplessctl io: unknown output '%s' (vacuum, conveyor, laser, release)\n", argv[1]);
+		fprintf(stderr, "clamplessctl modbus: unknown output '%s' (vacuum, conveyor, laser, release)\n", argv[1]);
 		return -2;
 	} else {
-		fprintf(stderr, "clamplessctl io: unknown command '%s'\n", c);
+		fprintf(stderr, "clamplessctl modbus: unknown command '%s'\n", c);
 		return -2;
 	}
 	int rc = cl_cell_io_move_wait(io, &cmd, timeout_ms, &st);
@@ -166,7 +166,7 @@ int cmd_io(int argc, char **argv)
 	}
 	cl_config *cfg;
 	if (cl_config_load(config, &cfg) < 0) {
-		fprintf(stderr, "clamplessctl io: %s\n", cl_err_msg());
+		fprintf(stderr, "clamplessctl modbus: %s\n", cl_err_msg());
 		return 1;
 	}
 	if (port > 0) {
@@ -179,13 +179,13 @@ int cmd_io(int argc, char **argv)
 		snprintf(text, sizeof text, "%s = { host = \"%s\"; port = %d; };", section, host, port);
 		cl_config_destroy(cfg);
 		if (cl_config_parse(text, "--port", &cfg) < 0) {
-			fprintf(stderr, "clamplessctl io: %s\n", cl_err_msg());
+			fprintf(stderr, "clamplessctl modbus: %s\n", cl_err_msg());
 			return 1;
 		}
 	}
 	cl_cell_io *io;
 	if (cl_cell_io_open_config(cfg, section, &io) < 0) {
-		fprintf(stderr, "clamplessctl io: %s\n", cl_err_msg());
+		fprintf(stderr, "clamplessctl modbus: %s\n", cl_err_msg());
 		cl_config_destroy(cfg);
 		return 1;
 	}
@@ -193,7 +193,7 @@ int cmd_io(int argc, char **argv)
 	if (rc == -2)
 		usage(stderr);
 	else if (rc < 0)
-		fprintf(stderr, "clamplessctl io: %s\n", cl_err_msg());
+		fprintf(stderr, "clamplessctl modbus: %s\n", cl_err_msg());
 	cl_cell_io_close(io);
 	cl_config_destroy(cfg);
 	return rc == 0 ? 0 : rc == -2 ? 2 : 1;
