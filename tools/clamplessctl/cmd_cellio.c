@@ -9,7 +9,7 @@ static void usage(FILE *f)
 {
 	fprintf(f, "usage: clamplessctl io [--json] [--socket PATH]\n"
 		   "       clamplessctl io set OUTPUT on|off [--socket PATH]\n"
-		   "  the cell's I/O through the daemon (`clamplessctl io` talks to Modbus directly, for commissioning).\n"
+		   "  the cell's I/O through the daemon (`clamplessctl modbus` talks to Modbus directly, for commissioning).\n"
 		   "  without arguments: the inputs (vacuum_ok, pallet_in_pos, robot_ready, fault, estop), the outputs\n"
 		   "  and the robot's state, from the daemon's last poll.\n"
 		   "  set: switch OUTPUT (vacuum, conveyor, laser, pallet_release); needs manual mode (clamplessctl mode\n"
