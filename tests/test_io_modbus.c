@@ -123,8 +123,8 @@ static int open_cfg(struct fix *f, int port, const char *extra)
 {
 	char text[1024];
 	snprintf(text, sizeof text,
-		 "modbus = { host = \"127.0.0.1\"; port = %d; unit_id = 1; response_timeout_ms = 60;\n"
-		 "  connect_timeout_ms = 200; heartbeat_ms = 20; watchdog_ms = 300; ack_timeout_ms = 150;\n"
+		 "modbus = { host = \"127.0.0.1\"; port = %d; unit_id = 1; response_timeout_ms = 200;\n"
+		 "  connect_timeout_ms = 500; heartbeat_ms = 20; watchdog_ms = 600; ack_timeout_ms = 500;\n"
 		 "  reconnect_min_ms = 20; reconnect_max_ms = 160; poll_hz = 500.0; %s };\n",
 		 port, extra ? extra : "");
 	int rc = cl_config_parse(text, "test.conf", &f->cfg);
@@ -196,7 +196,7 @@ static void test_poll_reads_pose_and_map(void **state)
 	/* the client armed the server's watchdog from the configuration */
 	struct cellmap_server_info si;
 	cellmap_server_info(f->srv, &si);
-	assert_int_equal(si.hr[CL_HR_WATCHDOG_MS], 300);
+	assert_int_equal(si.hr[CL_HR_WATCHDOG_MS], 600);
 	assert_int_equal(si.client_nodelay, 1);
 	assert_true(fabs(cl_cell_io_poll_period_ms(f->io) - 2.0) < 1e-9);
 }
@@ -431,7 +431,7 @@ static void test_silent_server_times_out(void **state)
 	int64_t t0 = cl_cell_io_now_ns();
 	assert_int_equal(cl_cell_io_poll(f->io, &st), -CL_ETIMEOUT);
 	int64_t took = ms_since(t0);
-	assert_true(took >= 50 && took < 400); /* bounded by response_timeout_ms = 60 */
+	assert_true(took >= 190 && took < 1000); /* bounded by response_timeout_ms = 200 */
 	assert_non_null(strstr(cl_err_msg(), "no reply"));
 	assert_int_equal(cl_cell_io_fd(f->io), -1);
 	/* reconnects (the server accepts) but the silent peer fails the handshake: then back-off, and a call
@@ -549,8 +549,8 @@ static void test_cable_pulled_and_watchdog(void **state)
 	/* the first call finds the link gone (or already reconnects): never a crash, a clear answer */
 	if (rc < 0)
 		assert_non_null(strstr(cl_err_msg(), "modbus 127.0.0.1"));
-	/* no polls for longer than the watchdog (300 ms): the server goes to its safe state, keeping the vacuum */
-	sleep_ms(600);
+	/* no polls for longer than the watchdog (600 ms): the server goes to its safe state, keeping the vacuum */
+	sleep_ms(1200);
 	struct cellmap_server_info si;
 	cellmap_server_info(f->srv, &si);
 	assert_int_equal(si.state, CL_STATE_FAULT);

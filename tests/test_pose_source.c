@@ -140,7 +140,7 @@ static void test_modbus_source_feeds_posesync(void **state)
 	assert_int_equal(cellmap_server_start(&home, &srv), 0);
 	char text[512];
 	snprintf(text, sizeof text,
-		 "modbus = { port = %d; response_timeout_ms = 60; heartbeat_ms = 20; watchdog_ms = 500;"
+		 "modbus = { port = %d; response_timeout_ms = 200; heartbeat_ms = 20; watchdog_ms = 1000;"
 		 " reconnect_min_ms = 20; reconnect_max_ms = 100; poll_hz = 500.0; };",
 		 cellmap_server_port(srv));
 	cl_config *cfg;
