@@ -185,7 +185,22 @@ cv::Mat dist_coeffs(const cl_camera_model &m)
 
 extern "C" {
 
+static int load_model(const char *path, cl_camera_model *out, int pose_optional);
+
+/* No exception may leave a C entry point (std::terminate): OpenCV's FileStorage throws cv::Exception and, on
+ * some malformed files, std::length_error and the like. */
 int cl_calib_load(const char *path, cl_camera_model *out, int pose_optional)
+{
+	try {
+		return load_model(path, out, pose_optional);
+	} catch (const std::exception &e) {
+		return cl_errorf(-CL_EFORMAT, "%s: not a readable camera file: %s", path ? path : "calib", e.what());
+	} catch (...) {
+		return cl_errorf(-CL_EFORMAT, "%s: not a readable camera file", path ? path : "calib");
+	}
+}
+
+static int load_model(const char *path, cl_camera_model *out, int pose_optional)
 {
 	if (!path || !out)
 		return cl_errorf(-CL_EINVAL, "calib: no file given");
