@@ -63,6 +63,30 @@ static void calib_root_not_map(void **state)
 	}
 }
 
+/* fuzz_calib: a mangled camera file on which OpenCV's FileStorage threw std::length_error (not a cv::Exception)
+ * out of cl_calib_load: abort. Now no exception leaves the C entry point. */
+static void calib_std_exception(void **state)
+{
+	(void)state;
+	static const char yml[] = "%YAML:1.0\n"
+				"---\n"
+				"# clera poinTs into &he pallet freme, mm\n"
+				"image_width: 6400\n"
+				"image_height: 1200\n"
+				"camera_matrix: !!opencv-matrix\n"
+				"   rows: 3\n"
+				"   cols: ls: 3\n"
+				"   dt: d\n"
+				"   : [ 5.5555555555555557e+03, 0., 7.99500001, 0., 0., 0   cols:";
+	char *path = write_temp(yml, sizeof yml - 1, ".yml");
+	cl_camera_model m;
+	assert_true(cl_calib_load(path, &m, 1) < 0);
+	assert_true(cl_calib_load(path, &m, 0) < 0);
+	assert_non_null(strstr(cl_err_msg(), path));
+	unlink(path);
+	free(path);
+}
+
 static void put_f32(uint16_t *r, float v)
 {
 	cl_cellmap_put_f32(r, v);
@@ -144,6 +168,7 @@ int main(void)
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test(calib_root_not_map),
 		cmocka_unit_test(calib_matrix_size_lies),
+		cmocka_unit_test(calib_std_exception),
 		cmocka_unit_test(modbus_status_pose_out_of_range),
 		cmocka_unit_test(config_unterminated_string),
 	};
