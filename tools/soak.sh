@@ -100,6 +100,7 @@ if [ -n "$vg" ]; then
 	errors=$(sed -n 's/.*ERROR SUMMARY: \([0-9]*\) errors.*/\1/p' "$work/valgrind.log" | tail -n 1)
 	definite=$(sed -n 's/.*definitely lost: \([0-9,]*\) bytes.*/\1/p' "$work/valgrind.log" | tail -n 1 | tr -d ,)
 	grep -E 'ERROR SUMMARY|definitely lost|indirectly lost|possibly lost|still reachable' "$work/valgrind.log" | sed 's/^==[0-9]*== /   /'
+	grep -h 'stopping:' "$work/daemon.log" | sed 's/^/   /'
 	echo "bench: valgrind_cycles $(jcount cycle_end) cycles"
 	echo "bench: valgrind_errors ${errors:-unknown} errors"
 	echo "bench: valgrind_definitely_lost ${definite:-0} bytes"
