@@ -87,10 +87,93 @@ static cl_tf back_off(const cl_tf *T_W_G, double d)
 	return cl_tf_mul(T_W_G, &shift);
 }
 
+static double cross2(const double o[2], const double a[2], const double b[2])
+{
+	return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+}
+
+static int cmp_xy(const void *pa, const void *pb)
+{
+	const double *a = pa, *b = pb;
+	return a[0] < b[0] ? -1 : a[0] > b[0] ? 1 : a[1] < b[1] ? -1 : a[1] > b[1];
+}
+
+void cl_plan_part_set_footprint(cl_plan_part *part, const double lo[3], const double hi[3])
+{
+	double pts[8][2];
+	part->top_z = -INFINITY;
+	part->bbox_min[0] = part->bbox_min[1] = INFINITY;
+	part->bbox_max[0] = part->bbox_max[1] = -INFINITY;
+	for (int c = 0; c < 8; c++) {
+		double m[3] = { c & 1 ? hi[0] : lo[0], c & 2 ? hi[1] : lo[1], c & 4 ? hi[2] : lo[2] }, q[3];
+		cl_tf_apply(&part->T_P_M, m, q);
+		part->top_z = fmax(part->top_z, q[2]);
+		for (int k = 0; k < 2; k++) {
+			pts[c][k] = q[k];
+			part->bbox_min[k] = fmin(part->bbox_min[k], q[k]);
+			part->bbox_max[k] = fmax(part->bbox_max[k], q[k]);
+		}
+	}
+	/* Andrew's monotone chain: the convex hull of the eight projected corners */
+	qsort(pts, 8, sizeof pts[0], cmp_xy);
+	double h[16][2];
+	int n = 0;
+	for (int i = 0; i < 8; i++) {
+		while (n >= 2 && cross2(h[n - 2], h[n - 1], pts[i]) <= 0)
+			n--;
+		h[n][0] = pts[i][0], h[n][1] = pts[i][1], n++;
+	}
+	for (int i = 6, lower = n + 1; i >= 0; i--) {
+		while (n >= lower && cross2(h[n - 2], h[n - 1], pts[i]) <= 0)
+			n--;
+		h[n][0] = pts[i][0], h[n][1] = pts[i][1], n++;
+	}
+	n--; /* the last point repeats the first */
+	part->n_footprint = n < 3 ? 0 : n > 8 ? 8 : n;
+	for (int i = 0; i < part->n_footprint; i++)
+		part->footprint[i][0] = h[i][0], part->footprint[i][1] = h[i][1];
+}
+
+/* A part's outline as a polygon: its hull, or its box. */
+static int outline(const cl_plan_part *p, double out[8][2])
+{
+	if (p->n_footprint >= 3) {
+		for (int i = 0; i < p->n_footprint; i++)
+			out[i][0] = p->footprint[i][0], out[i][1] = p->footprint[i][1];
+		return p->n_footprint;
+	}
+	double box[4][2] = { { p->bbox_min[0], p->bbox_min[1] }, { p->bbox_max[0], p->bbox_min[1] },
+			     { p->bbox_max[0], p->bbox_max[1] }, { p->bbox_min[0], p->bbox_max[1] } };
+	for (int i = 0; i < 4; i++)
+		out[i][0] = box[i][0], out[i][1] = box[i][1];
+	return 4;
+}
+
+/* Separating axis test of the two convex outlines: side by side parts, however rotated, do not overlap. */
 static bool overlaps(const cl_plan_part *a, const cl_plan_part *b)
 {
-	return a->bbox_min[0] < b->bbox_max[0] && b->bbox_min[0] < a->bbox_max[0] && a->bbox_min[1] < b->bbox_max[1] &&
-	       b->bbox_min[1] < a->bbox_max[1];
+	double pa[8][2], pb[8][2];
+	int na = outline(a, pa), nb = outline(b, pb);
+	for (int pass = 0; pass < 2; pass++) {
+		double(*p)[2] = pass ? pb : pa;
+		int n = pass ? nb : na;
+		for (int i = 0; i < n; i++) {
+			const double *u = p[i], *v = p[(i + 1) % n];
+			double ax = -(v[1] - u[1]), ay = v[0] - u[0];
+			double amin = INFINITY, amax = -INFINITY, bmin = INFINITY, bmax = -INFINITY;
+			for (int k = 0; k < na; k++) {
+				double d = ax * pa[k][0] + ay * pa[k][1];
+				amin = fmin(amin, d), amax = fmax(amax, d);
+			}
+			for (int k = 0; k < nb; k++) {
+				double d = ax * pb[k][0] + ay * pb[k][1];
+				bmin = fmin(bmin, d), bmax = fmax(bmax, d);
+			}
+			if (amax <= bmin || bmax <= amin)
+				return false;
+		}
+	}
+	return true;
 }
 
 static bool obstructed(const cl_plan_part *parts, int n, const uint8_t *taken, int i)

@@ -121,11 +121,36 @@ static void grasp_alternatives_and_refusals(void **state)
 	assert_int_equal(cl_planner_plan_step(NULL, &cell, recipe, 0, parts, 1, NULL, &p), -CL_EINVAL);
 }
 
+static void rotated_neighbours_do_not_obstruct(void **state)
+{
+	(void)state;
+	/* a plate turned 45 degrees and a pin beside it, higher: their bounding boxes overlap, their outlines do not */
+	const double plate_lo[3] = { -60, -40, -4 }, plate_hi[3] = { 60, 40, 4 };
+	const double pin_lo[3] = { -25, -8, -8 }, pin_hi[3] = { 25, 8, 5 };
+	double tp[3] = { 100, 130, 4 }, tq[3] = { 185, 130, 8 };
+	cl_plan_part parts[2] = { { .model = 0, .T_P_M = cl_tf_from_rpy(0, 0, M_PI / 4, tp) },
+				  { .model = 1, .T_P_M = cl_tf_from_rpy(0, 0, M_PI / 4, tq) } };
+	cl_plan_part_set_footprint(&parts[0], plate_lo, plate_hi);
+	cl_plan_part_set_footprint(&parts[1], pin_lo, pin_hi);
+	assert_int_equal(parts[0].n_footprint, 4);
+	assert_true(fabs(parts[0].top_z - 8) < 1e-9);
+	assert_true(parts[0].bbox_max[0] > parts[1].bbox_min[0]); /* the boxes overlap */
+	cl_pick_plan p;
+	assert_int_equal(cl_planner_plan_step(&lim, &cell, recipe, 0, parts, 2, NULL, &p), 0);
+	assert_int_equal(p.part, 0);
+	/* slide the pin onto the plate: now it is in the way */
+	parts[1].T_P_M.t[0] = 120;
+	cl_plan_part_set_footprint(&parts[1], pin_lo, pin_hi);
+	assert_int_equal(cl_planner_plan_step(&lim, &cell, recipe, 0, parts, 2, NULL, &p), -CL_ENOTFOUND);
+	assert_non_null(strstr(cl_err_msg(), "1 obstructed"));
+}
+
 int main(void)
 {
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test(highest_unobstructed_first),
 		cmocka_unit_test(grasp_alternatives_and_refusals),
+		cmocka_unit_test(rotated_neighbours_do_not_obstruct),
 	};
 	return cmocka_run_group_tests(tests, setup, teardown);
 }

@@ -36,7 +36,9 @@ typedef struct cl_plan_part {
 	int model;           /* recipe model index */
 	cl_tf T_P_M;         /* its pose on the pallet */
 	double top_z;        /* highest point, mm in P */
-	double bbox_min[2], bbox_max[2]; /* footprint in P (x, y) */
+	double bbox_min[2], bbox_max[2]; /* footprint's bounding box in P (x, y) */
+	int n_footprint;                 /* 0: the box above is the footprint */
+	double footprint[8][2];          /* else its convex outline seen from above, counter-clockwise, in P */
 	bool ambiguous;      /* the matcher could not tell two poses apart: never picked */
 	double confidence;
 } cl_plan_part;
@@ -50,6 +52,10 @@ typedef struct cl_pick_plan {
 	cl_tf T_W_T[CL_MOVE_COUNT];
 	cl_tf T_W_G_pick, T_W_G_place; /* the cup at the grasp and at the place, for the record */
 } cl_pick_plan;
+
+/* Fill part->footprint (and the box) with the convex outline, seen from above, of the model box lo..hi (in M)
+ * placed at part->T_P_M. */
+void cl_plan_part_set_footprint(cl_plan_part *part, const double lo[3], const double hi[3]);
 
 /* Name of a move ("approach", "pick", ...). */
 const char *cl_plan_move_name(enum cl_plan_move m);

@@ -247,19 +247,10 @@ static void build_parts(struct daemon *d)
 			continue;
 		cl_plan_part *p = &d->parts[d->n_parts++];
 		*p = (cl_plan_part){ .model = model, .T_P_M = det->T_P_M, .ambiguous = det->ambiguous,
-				     .confidence = det->confidence, .top_z = -1e9,
-				     .bbox_min = { 1e9, 1e9 }, .bbox_max = { -1e9, -1e9 } };
+				     .confidence = det->confidence };
 		double lo[3], hi[3];
 		cl_mesh_bbox(&d->meshes[model], lo, hi);
-		for (int c = 0; c < 8; c++) {
-			double m[3] = { c & 1 ? hi[0] : lo[0], c & 2 ? hi[1] : lo[1], c & 4 ? hi[2] : lo[2] }, q[3];
-			cl_tf_apply(&det->T_P_M, m, q);
-			p->top_z = fmax(p->top_z, q[2]);
-			for (int k = 0; k < 2; k++) {
-				p->bbox_min[k] = fmin(p->bbox_min[k], q[k]);
-				p->bbox_max[k] = fmax(p->bbox_max[k], q[k]);
-			}
-		}
+		cl_plan_part_set_footprint(p, lo, hi);
 	}
 }
 
