@@ -140,8 +140,8 @@ int main(int argc, char **argv)
 			: !strcmp(faults[i], "camera_stop_mid_sweep") ? &s.faults.camera_stop_mid_sweep
 			: !strcmp(faults[i], "estop") ? &s.faults.estop : NULL;
 		if (!f) {
-			fprintf(stderr, "cellsim: --fault: unknown fault '%s' (stall, vacuum_loss, camera_stop_mid_sweep, estop)\n",
-				faults[i]);
+			cl_errorf(-CL_EINVAL, "--fault: unknown fault '%s' (stall, vacuum_loss, camera_stop_mid_sweep, estop)",
+				  faults[i]);
 			goto err_sim;
 		}
 		*f = true;
