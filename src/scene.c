@@ -591,6 +591,12 @@ int cl_scene_place_random(cl_scene *s, const int *models, int n, uint64_t seed, 
 				w -= md->stable[k].weight;
 				k++;
 			}
+			if (s->rest_upright) /* the face the part is drawn standing on, when it is a stable one */
+				for (int u = 0; u < md->n_stable; u++)
+					if (md->stable[u].T_S_M.r[8] > 0.999) {
+						k = u;
+						break;
+					}
 			double yaw = 2 * M_PI * rng_unit(&rng), z[3] = { 0, 0, 1 };
 			cl_tf Rz = cl_tf_from_axis_angle(z, yaw, NULL);
 			cl_tf T = cl_tf_mul(&Rz, &md->stable[k].T_S_M);

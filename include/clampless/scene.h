@@ -54,6 +54,7 @@ typedef struct cl_scene {
 	cl_scene_model *models;
 	int n_parts, cap_parts;
 	cl_scene_part *parts;
+	int rest_upright; /* cl_scene_place_random lays parts with M's z axis up where that is a stable face */
 } cl_scene;
 
 /* An empty scene on a pallet of size_x x size_y mm (the `cell.pallet_size`). */

@@ -35,10 +35,11 @@ static int cfg_d(const cl_config *cfg, const char *key, double def, double lo, d
 
 static int read_config(struct sim *s, const cl_config *cfg)
 {
-	static const char *const sim_keys[] = { "recipe", "parts", "seed", "clearance_mm", "pick_tol_mm", "pick_tol_deg",
+	static const char *const sim_keys[] = { "recipe", "parts", "seed", "clearance_mm", "rest", "pick_tol_mm", "pick_tol_deg",
 						"vacuum_delay_ms", "laser_always_on", "control", "camera", "robot",
 						"conveyor", "render", "faults", NULL };
 	static const char *const cam_keys[] = { "serial", "address", "fps", "packet_loss", NULL };
+	static const char *const rest_modes[] = { "any", "upright", NULL }; /* sim.rest: faces drawn by weight, or M's z up */
 	static const char *const robot_keys[] = { "speed_max_mm_s", "rot_speed_deg_s", "approach_speed_mm_s",
 						  "reach_mm", "home", NULL };
 	static const char *const conv_keys[] = { "leave_s", "transfer_s", NULL };
@@ -71,6 +72,7 @@ static int read_config(struct sim *s, const cl_config *cfg)
 	    (r = cfg_d(cfg, "sim.pick_tol_deg", 3.0, 0.001, 90, &c->pick_tol_deg)) < 0 ||
 	    (r = cfg_d(cfg, "sim.vacuum_delay_ms", 50, 0, 10000, &ms)) < 0 ||
 	    (r = cfg_d(cfg, "sim.clearance_mm", 5, 0, 100, &c->clearance_mm)) < 0 ||
+	    (r = cl_config_enum(cfg, "sim.rest", rest_modes, 0, &c->rest_upright)) < 0 ||
 	    (r = cfg_d(cfg, "sim.robot.speed_max_mm_s", 2000, 1, 10000, &c->speed_max_mm_s)) < 0 ||
 	    (r = cfg_d(cfg, "sim.robot.rot_speed_deg_s", 180, 1, 3600, &c->rot_speed_deg_s)) < 0 ||
 	    (r = cfg_d(cfg, "sim.robot.approach_speed_mm_s", 500, 1, 10000, &c->approach_speed_mm_s)) < 0 ||
@@ -208,6 +210,7 @@ static int new_pallet(struct sim *s, const char *scene_file)
 			x ^= x >> 33;
 			models[i] = (int)(x % (uint64_t)s->scene->n_models);
 		}
+		s->scene->rest_upright = s->cfg.rest_upright;
 		r = cl_scene_place_random(s->scene, models, s->cfg.parts, s->cfg.seed + (uint64_t)s->pallet - 1,
 					  s->cfg.clearance_mm);
 		free(models);

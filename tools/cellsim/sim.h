@@ -74,6 +74,7 @@ struct sim_config {
 	int parts;
 	uint64_t seed;
 	double clearance_mm;
+	int rest_upright; /* sim.rest = "upright": parts lie as drawn (M's z up) */
 	bool laser_always_on;
 	int port;
 	char control_path[256];
