@@ -1,0 +1,446 @@
+/* clamplessd against cellsim, end to end: a full cycle, and every failure path the cell must survive.
+ *
+ * Each test starts a cellsim (a GigE Vision camera and a Modbus robot on loopback, faults switched through its
+ * control socket) and a clamplessd on config/sim.conf, in a network namespace of this test's own when it runs as
+ * root (so no other camera on the machine holds the GigE Vision port). The robot runs fast; the checks read
+ * cellsim's report (the truth: what was picked and placed, and how far from target) and the daemon's journal. */
+#include <stdarg.h>
+#include <stddef.h>
+#include <setjmp.h>
+#include <cmocka.h>
+
+#include "clampless/journal.h"
+#include "support/proc.h"
+
+#include <jansson.h>
+#include <net/if.h>
+#include <sched.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/ioctl.h>
+#include <sys/socket.h>
+#include <sys/stat.h>
+#include <sys/un.h>
+#include <time.h>
+#include <unistd.h>
+
+struct cell {
+	char dir[128];
+	char sim_sock[100], ctl_sock[100], journal[200], report[200], truth[200], recipe[200];
+	int port;
+	struct test_proc sim, daemon;
+};
+
+static bool have_programs;
+static struct cell *current; /* stopped by the teardown when a test fails halfway */
+
+static int private_network(void)
+{
+	if (geteuid() != 0 || unshare(CLONE_NEWNET) < 0)
+		return -1;
+	int fd = socket(AF_INET, SOCK_DGRAM, 0);
+	struct ifreq ifr;
+	memset(&ifr, 0, sizeof ifr);
+	snprintf(ifr.ifr_name, sizeof ifr.ifr_name, "lo");
+	int rc = -1;
+	if (fd >= 0 && ioctl(fd, SIOCGIFFLAGS, &ifr) == 0) {
+		ifr.ifr_flags |= IFF_UP | IFF_RUNNING;
+		rc = ioctl(fd, SIOCSIFFLAGS, &ifr);
+	}
+	if (fd >= 0)
+		close(fd);
+	return rc;
+}
+
+static int group_setup(void **state)
+{
+	(void)state;
+	have_programs = test_have_program("cellsim") && test_have_program("clamplessd");
+	if (private_network() < 0)
+		fprintf(stderr, "test_daemon: not root or no network namespaces: sharing this machine's loopback\n");
+	return 0;
+}
+
+/* Fast robot, a sweep that still gives ~1 mm profile spacing; one cycle unless the test says otherwise. */
+static const char *const sim_fast[] = { "--set", "sim.robot.speed_max_mm_s=4000", "--set", "sim.conveyor.leave_s=0.2",
+					"--set", "sim.conveyor.transfer_s=0.3", NULL };
+
+static void cell_init(struct cell *c, const char *name)
+{
+	memset(c, 0, sizeof *c);
+	snprintf(c->dir, sizeof c->dir, "/tmp/cl_test_daemon_%s_XXXXXX", name);
+	assert_non_null(mkdtemp(c->dir));
+	snprintf(c->sim_sock, sizeof c->sim_sock, "%.80s/sim.sock", c->dir);
+	snprintf(c->ctl_sock, sizeof c->ctl_sock, "%.80s/ctl.sock", c->dir);
+	snprintf(c->journal, sizeof c->journal, "%s/journal.log", c->dir);
+	snprintf(c->report, sizeof c->report, "%s/report.json", c->dir);
+	snprintf(c->truth, sizeof c->truth, "%s/truth.json", c->dir);
+	snprintf(c->recipe, sizeof c->recipe, "config/recipes/demo.json");
+}
+
+static int teardown(void **state)
+{
+	(void)state;
+	if (current) {
+		test_proc_stop(&current->daemon, SIGKILL, 5000);
+		test_proc_stop(&current->sim, SIGKILL, 5000);
+		current = NULL;
+	}
+	return 0;
+}
+
+static void start_sim(struct cell *c, int seed, const char *fault)
+{
+	current = c;
+	char seed_s[32];
+	snprintf(seed_s, sizeof seed_s, "sim.seed=%d", seed); /* the later pallets, and the sensor noise */
+	/* a known pallet (three parts lying as the recipe expects), so the checks do not hang on a random layout */
+	const char *args[40] = { "--config", "config/sim.conf", "--modbus-port", "0", "--control", c->sim_sock,
+				 "--report", c->report, "--truth", c->truth, "--scene", "tests/data/scene_three.json",
+				 "--set", seed_s };
+	int n = 14;
+	for (int i = 0; sim_fast[i]; i++)
+		args[n++] = sim_fast[i];
+	if (fault) {
+		args[n++] = "--fault";
+		args[n++] = fault;
+	}
+	args[n] = NULL;
+	assert_int_equal(test_proc_start(&c->sim, c->dir, "cellsim", args), 0);
+	char line[512];
+	if (test_proc_wait_line(&c->sim, false, "cellsim: ready", 20000, line, sizeof line) < 0)
+		fail_msg("cellsim did not start; see %s", c->sim.err_path);
+	const char *m = strstr(line, "modbus=127.0.0.1:");
+	assert_non_null(m);
+	c->port = atoi(m + strlen("modbus=127.0.0.1:"));
+	assert_true(c->port > 0);
+}
+
+static void start_daemon(struct cell *c, int cycles, const char *const *extra)
+{
+	static char port_o[64], journal_o[256], ctl_o[256], cycles_s[16], recipe_o[256];
+	snprintf(port_o, sizeof port_o, "modbus.port=%d", c->port);
+	snprintf(journal_o, sizeof journal_o, "daemon.journal=%s", c->journal);
+	snprintf(ctl_o, sizeof ctl_o, "daemon.ctl_socket=%s", c->ctl_sock);
+	snprintf(recipe_o, sizeof recipe_o, "daemon.recipe=%s%s", c->recipe[0] == '/' ? "" : "../", c->recipe);
+	snprintf(cycles_s, sizeof cycles_s, "%d", cycles);
+	const char *args[40] = { "--config", "config/sim.conf", "--cycles", cycles_s, "-o", port_o, "-o", journal_o,
+				 "-o", ctl_o, "-o", recipe_o, "-o", "daemon.move_speed_mm_s=3000", "-o",
+				 "daemon.approach_speed_mm_s=1000" };
+	int n = 16;
+	for (int i = 0; extra && extra[i]; i++)
+		args[n++] = extra[i];
+	args[n] = NULL;
+	assert_int_equal(test_proc_start(&c->daemon, c->dir, "clamplessd", args), 0);
+}
+
+/* Send one line to cellsim's control socket; the reply must start with "ok". */
+static void sim_cmd(struct cell *c, const char *cmd)
+{
+	int fd = socket(AF_UNIX, SOCK_STREAM, 0);
+	struct sockaddr_un a = { .sun_family = AF_UNIX };
+	snprintf(a.sun_path, sizeof a.sun_path, "%s", c->sim_sock);
+	assert_int_equal(connect(fd, (struct sockaddr *)&a, sizeof a), 0);
+	char line[256], reply[512] = "";
+	snprintf(line, sizeof line, "%s\n", cmd);
+	assert_int_equal(write(fd, line, strlen(line)), (ssize_t)strlen(line));
+	ssize_t r = read(fd, reply, sizeof reply - 1);
+	close(fd);
+	assert_true(r > 0);
+	reply[r] = 0;
+	if (strncmp(reply, "ok", 2) != 0)
+		fail_msg("cellsim control '%s': %s", cmd, reply);
+}
+
+static int daemon_wait(struct cell *c, int timeout_ms)
+{
+	int st;
+	if (test_proc_wait_exit(&c->daemon, timeout_ms, &st) < 0)
+		return -1;
+	return WIFEXITED(st) ? WEXITSTATUS(st) : 128 + WTERMSIG(st);
+}
+
+static json_t *stop_sim_report(struct cell *c)
+{
+	test_proc_stop(&c->sim, SIGTERM, 10000);
+	json_error_t e;
+	json_t *r = json_load_file(c->report, 0, &e);
+	if (!r)
+		fail_msg("cellsim report %s: %s", c->report, e.text);
+	return r;
+}
+
+static int events(json_t *report, const char *kind)
+{
+	json_t *ev = json_object_get(report, "events"), *e;
+	size_t i;
+	int n = 0;
+	json_array_foreach(ev, i, e) n += !strcmp(json_string_value(json_object_get(e, "event")), kind);
+	return n;
+}
+
+/* No part of the pallet was placed twice (cellsim counts each place of each part). */
+static void assert_no_double_place(json_t *report)
+{
+	json_t *ev = json_object_get(report, "events"), *e;
+	size_t i;
+	int placed[4096] = { 0 };
+	json_array_foreach(ev, i, e) {
+		if (strcmp(json_string_value(json_object_get(e, "event")), "place"))
+			continue;
+		int pallet = (int)json_integer_value(json_object_get(e, "pallet"));
+		int part = (int)json_integer_value(json_object_get(e, "part"));
+		int k = (pallet % 64) * 64 + (part % 64);
+		if (placed[k]++)
+			fail_msg("part %d of pallet %d placed twice", part, pallet);
+	}
+}
+
+struct jcount {
+	const char *type;
+	int n;
+	int ok;
+};
+
+static int jcount_fn(json_t *rec, void *user)
+{
+	struct jcount *c = user;
+	if (!strcmp(json_string_value(json_object_get(rec, "type")), c->type)) {
+		c->n++;
+		c->ok += json_is_true(json_object_get(rec, "ok"));
+	}
+	return 0;
+}
+
+static int journal_count(struct cell *c, const char *type, int *ok)
+{
+	struct jcount jc = { .type = type };
+	cl_journal_read(c->journal, jcount_fn, &jc, NULL);
+	if (ok)
+		*ok = jc.ok;
+	return jc.n;
+}
+
+/* Wait until the journal holds n records of a type. */
+static int journal_wait(struct cell *c, const char *type, int n, int timeout_ms)
+{
+	for (int t = 0; t < timeout_ms; t += 50) {
+		if (journal_count(c, type, NULL) >= n)
+			return 0;
+		struct timespec ts = { 0, 50000000 };
+		nanosleep(&ts, NULL);
+	}
+	return -1;
+}
+
+#define SKIP_WITHOUT_PROGRAMS()                                                                   \
+	do {                                                                                      \
+		if (!have_programs) {                                                             \
+			fprintf(stderr, "skipped: build/cellsim or build/clamplessd not built\n"); \
+			skip();                                                                   \
+		}                                                                                 \
+	} while (0)
+
+static void full_cycle_places_within_tolerance(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	struct cell c;
+	cell_init(&c, "full");
+	start_sim(&c, 11, NULL);
+	start_daemon(&c, 1, NULL);
+	assert_int_equal(daemon_wait(&c, 90000), 0);
+	json_t *r = stop_sim_report(&c);
+	int placed_ok = 0;
+	assert_int_equal(journal_count(&c, "cycle_end", NULL), 1);
+	journal_count(&c, "placed", &placed_ok);
+	json_t *sum = json_object_get(r, "summary");
+	int places = (int)json_integer_value(json_object_get(sum, "placed"));
+	fprintf(stderr, "full cycle: %d placed (daemon says %d), place error mean %.3f mm / %.3f deg, max %.3f mm / %.3f deg\n",
+		places, placed_ok, json_number_value(json_object_get(sum, "place_err_mm_mean")),
+		json_number_value(json_object_get(sum, "place_err_deg_mean")),
+		json_number_value(json_object_get(sum, "place_err_mm_max")),
+		json_number_value(json_object_get(sum, "place_err_deg_max")));
+	/* Every part of the recipe lies as the recipe expects: each one the matcher finds is placed, and a step is
+	 * skipped only because its part was not found or not told apart (the matcher misses brackets at times:
+	 * issue 5), never because a target was refused or a pick failed. */
+	int skipped = journal_count(&c, "skipped", NULL);
+	fprintf(stderr, "full cycle: %d of 3 steps skipped (part not found)\n", skipped);
+	assert_int_equal(places + skipped, 3);
+	assert_true(places >= 2);
+	assert_int_equal(test_count_lines(c.journal, "refused"), 0);
+	assert_int_equal(places, placed_ok); /* the daemon's record and the truth agree */
+	assert_int_equal(events(r, "drop"), 0);
+	assert_int_equal(events(r, "pick_failed"), 0);
+	assert_true(json_number_value(json_object_get(sum, "place_err_mm_max")) < 1.0);
+	assert_true(json_number_value(json_object_get(sum, "place_err_deg_max")) < 2.5);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
+static void modbus_dropped_mid_cycle_resumes(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	struct cell c;
+	cell_init(&c, "modbus");
+	start_sim(&c, 11, NULL);
+	start_daemon(&c, 1, NULL);
+	if (journal_wait(&c, "plan", 1, 60000) < 0)
+		fail_msg("no pick planned; see %s", c.daemon.err_path);
+	sim_cmd(&c, "drop_modbus 800");
+	assert_int_equal(daemon_wait(&c, 90000), 0);
+	json_t *r = stop_sim_report(&c);
+	assert_true(test_count_lines(c.daemon.err_path, "cell link lost") >= 1);
+	int placed_ok = 0;
+	journal_count(&c, "placed", &placed_ok);
+	assert_true(placed_ok >= 1);
+	assert_int_equal((int)json_integer_value(json_object_get(json_object_get(r, "summary"), "placed")), placed_ok);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
+static void camera_stopped_mid_sweep_rescans(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	struct cell c;
+	cell_init(&c, "camera");
+	start_sim(&c, 11, "camera_stop_mid_sweep");
+	start_daemon(&c, 1, NULL);
+	if (test_proc_wait_line(&c.daemon, true, "rescanning once", 60000, NULL, 0) < 0)
+		fail_msg("the broken scan was not noticed; see %s", c.daemon.err_path);
+	sim_cmd(&c, "camera_start"); /* the camera is back (power-cycled): the rescan must find it */
+	assert_int_equal(daemon_wait(&c, 120000), 0);
+	json_t *r = stop_sim_report(&c);
+	assert_true(journal_count(&c, "scan", NULL) >= 2); /* the broken one, then the rescan */
+	assert_true(test_count_lines(c.daemon.err_path, "rescanning once") >= 1);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
+static void vacuum_lost_in_transfer_alarms(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	struct cell c;
+	cell_init(&c, "vacuum");
+	start_sim(&c, 11, "vacuum_loss");
+	start_daemon(&c, 1, NULL);
+	if (journal_wait(&c, "alarm", 1, 90000) < 0)
+		fail_msg("no alarm after the vacuum was lost; see %s", c.daemon.err_path);
+	assert_true(test_count_lines(c.daemon.err_path, "vacuum lost") >= 1);
+	/* in alarm the robot stands still and nothing more is placed */
+	test_proc_stop(&c.daemon, SIGTERM, 10000);
+	json_t *r = stop_sim_report(&c);
+	assert_true(events(r, "drop") >= 1);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
+static void killed_and_restarted_continues_from_journal(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	struct cell c;
+	cell_init(&c, "restart");
+	start_sim(&c, 11, NULL);
+	start_daemon(&c, 1, NULL);
+	if (journal_wait(&c, "picked", 1, 60000) < 0)
+		fail_msg("nothing picked; see %s", c.daemon.err_path);
+	test_proc_stop(&c.daemon, SIGKILL, 5000); /* mid-transfer: a part on the cup */
+	start_daemon(&c, 1, NULL);
+	assert_int_equal(daemon_wait(&c, 90000), 0);
+	json_t *r = stop_sim_report(&c);
+	assert_true(test_count_lines(c.daemon.err_path, "was open at start-up") >= 1);
+	int placed_ok = 0;
+	journal_count(&c, "placed", &placed_ok);
+	assert_int_equal(journal_count(&c, "cycle_end", NULL), 1);
+	assert_int_equal((int)json_integer_value(json_object_get(json_object_get(r, "summary"), "placed")), placed_ok);
+	assert_int_equal(events(r, "drop"), 0);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
+static void bad_recipe_on_sighup_is_rejected(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	struct cell c;
+	cell_init(&c, "sighup");
+	/* a copy of the recipe in the test's folder, its model paths made absolute */
+	snprintf(c.recipe, sizeof c.recipe, "%.150s/recipe.json", c.dir);
+	char cwd[256], cmd[1024];
+	assert_non_null(getcwd(cwd, sizeof cwd));
+	snprintf(cmd, sizeof cmd, "sed 's|\\.\\./models/|%s/config/models/|' config/recipes/demo.json > %s", cwd, c.recipe);
+	assert_int_equal(system(cmd), 0);
+	start_sim(&c, 11, NULL);
+	start_daemon(&c, 1, NULL);
+	if (test_proc_wait_line(&c.daemon, true, "clamplessd 0", 30000, NULL, 0) < 0)
+		fail_msg("daemon did not start; see %s", c.daemon.err_path);
+	FILE *f = fopen(c.recipe, "w");
+	fputs("{\"recipe\": \"broken\", \"models\": {", f); /* torn */
+	fclose(f);
+	kill(c.daemon.pid, SIGHUP);
+	assert_int_equal(daemon_wait(&c, 90000), 0);
+	json_t *r = stop_sim_report(&c);
+	assert_true(test_count_lines(c.daemon.err_path, "reload rejected, keeping recipe demo") >= 1);
+	assert_int_equal(journal_count(&c, "reload_rejected", NULL), 1);
+	assert_int_equal(journal_count(&c, "cycle_end", NULL), 1);
+	json_decref(r);
+}
+
+static void notify_socket_gets_ready_and_watchdog(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	struct cell c;
+	cell_init(&c, "notify");
+	char path[100];
+	snprintf(path, sizeof path, "%.80s/notify.sock", c.dir);
+	int fd = socket(AF_UNIX, SOCK_DGRAM | SOCK_CLOEXEC, 0);
+	struct sockaddr_un a = { .sun_family = AF_UNIX };
+	snprintf(a.sun_path, sizeof a.sun_path, "%s", path);
+	assert_int_equal(bind(fd, (struct sockaddr *)&a, sizeof a), 0);
+	struct timeval tv = { 1, 0 };
+	setsockopt(fd, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
+	start_sim(&c, 11, NULL);
+	setenv("NOTIFY_SOCKET", path, 1);
+	setenv("WATCHDOG_USEC", "400000", 1);
+	start_daemon(&c, 1, NULL);
+	unsetenv("NOTIFY_SOCKET");
+	unsetenv("WATCHDOG_USEC");
+	bool ready = false;
+	int watchdogs = 0;
+	for (int i = 0; i < 60 && !(ready && watchdogs >= 3); i++) {
+		char msg[512];
+		ssize_t n = recv(fd, msg, sizeof msg - 1, 0);
+		if (n <= 0)
+			continue;
+		msg[n] = 0;
+		ready |= strstr(msg, "READY=1") != NULL;
+		watchdogs += strstr(msg, "WATCHDOG=1") != NULL;
+	}
+	close(fd);
+	test_proc_stop(&c.daemon, SIGTERM, 20000);
+	json_t *r = stop_sim_report(&c);
+	json_decref(r);
+	assert_true(ready);
+	assert_true(watchdogs >= 3);
+}
+
+int main(void)
+{
+	const struct CMUnitTest tests[] = {
+		cmocka_unit_test_teardown(full_cycle_places_within_tolerance, teardown),
+		cmocka_unit_test_teardown(modbus_dropped_mid_cycle_resumes, teardown),
+		cmocka_unit_test_teardown(camera_stopped_mid_sweep_rescans, teardown),
+		cmocka_unit_test_teardown(vacuum_lost_in_transfer_alarms, teardown),
+		cmocka_unit_test_teardown(killed_and_restarted_continues_from_journal, teardown),
+		cmocka_unit_test_teardown(bad_recipe_on_sighup_is_rejected, teardown),
+		cmocka_unit_test_teardown(notify_socket_gets_ready_and_watchdog, teardown),
+	};
+	return cmocka_run_group_tests(tests, group_setup, NULL);
+}
