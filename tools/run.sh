@@ -2,7 +2,8 @@
 # The main job (make run): the simulated cell. Starts cellsim (a GigE Vision camera and a Modbus robot on
 # loopback) and clamplessd on config/sim.conf, runs a few cycles on random pallets, and prints for each cycle
 # the parts found and placed, their place errors against cellsim's truth, and where the time went; then stops
-# both cleanly.   Usage: tools/run.sh [BUILD_DIR]   (CYCLES=3 SEED=1 PARTS=6 in the environment)
+# both cleanly.   Usage: tools/run.sh [BUILD_DIR]   (CYCLES=3 SEED=1 PARTS=6 in the environment; DAEMON_OPTS,
+# and JOURNAL_OUT / REPORT_OUT to keep the journal and cellsim's report)
 set -euo pipefail
 # As root, run in a network namespace of our own (its own loopback): the GigE Vision port and Modbus port of
 # this simulated cell cannot collide with another cellsim or camera on this machine.
@@ -50,6 +51,8 @@ wait "$sim_pid" 2>/dev/null || true
 sim_pid=""
 echo "== cellsim's account (the truth)"
 sed 's/^/   /' "$work/cellsim.out" | grep -v 'cellsim: ready' || true
+[ -z "${JOURNAL_OUT:-}" ] || cp "$work/journal.log" "$JOURNAL_OUT"
+[ -z "${REPORT_OUT:-}" ] || cp "$work/report.json" "$REPORT_OUT"
 echo "== the journal: cycles"
 "$build/clamplessctl" log --journal "$work/journal.log" 2>&1 | sed 's/^/   /' || true
 exit "$rc"
