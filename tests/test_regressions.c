@@ -1,6 +1,6 @@
 /* Regressions: every input the fuzzers (tests/fuzz/, `make fuzz`) found to crash, leak or misbehave, kept as a
  * test of what clampless must answer instead. The inputs are inline (the originals, as libFuzzer wrote them, are
- * in tests/fuzz/regressions/ and seed the fuzzers' corpora too). */
+ * in tests/fuzz/regressions/; the fixed ones are also in the seed corpora, so `make fuzz` replays them). */
 #include <stdarg.h>
 #include <stddef.h>
 #include <setjmp.h>
