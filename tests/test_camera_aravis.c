@@ -478,10 +478,12 @@ static void test_packet_loss(void **state)
 	cl_camera_close(cam);
 	held_cam = NULL;
 
-	/* without resend, frames with a hole are dropped, never delivered */
+	/* without resend, frames with a hole are dropped, never delivered; 3 packets in 1000 over ~60 frames make a
+	 * lossless run (which would prove nothing) about e^-40 unlikely */
+	g_object_set(fc, "gvsp-lost-ratio", 0.003, NULL);
 	assert_int_equal(open_cam(&cam, "id = \"%s\"; fps = 50.0; packet_size = 8192; packet_resend = false;", "127.0.0.1"), 0);
 	assert_int_equal(cl_camera_start(cam), 0);
-	stream_lossy(cam, 10, check_pattern, &d);
+	stream_lossy(cam, 30, check_pattern, &d);
 	printf("resend off: %llu complete, %llu incomplete, %llu lost\n", (unsigned long long)d.complete,
 	       (unsigned long long)d.incomplete, (unsigned long long)d.lost);
 	assert_true(d.incomplete + d.lost > 0);

@@ -260,7 +260,7 @@ static void full_cycle_places_within_tolerance(void **state)
 {
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
-	struct cell c;
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
 	cell_init(&c, "full");
 	start_sim(&c, 11, NULL);
 	start_daemon(&c, 1, NULL);
@@ -299,7 +299,7 @@ static void modbus_dropped_mid_cycle_resumes(void **state)
 {
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
-	struct cell c;
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
 	cell_init(&c, "modbus");
 	start_sim(&c, 11, NULL);
 	start_daemon(&c, 1, NULL);
@@ -321,7 +321,7 @@ static void camera_stopped_mid_sweep_rescans(void **state)
 {
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
-	struct cell c;
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
 	cell_init(&c, "camera");
 	start_sim(&c, 11, "camera_stop_mid_sweep");
 	start_daemon(&c, 1, NULL);
@@ -340,7 +340,7 @@ static void vacuum_lost_in_transfer_alarms(void **state)
 {
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
-	struct cell c;
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
 	cell_init(&c, "vacuum");
 	start_sim(&c, 11, "vacuum_loss");
 	start_daemon(&c, 1, NULL);
@@ -359,7 +359,7 @@ static void killed_and_restarted_continues_from_journal(void **state)
 {
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
-	struct cell c;
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
 	cell_init(&c, "restart");
 	start_sim(&c, 11, NULL);
 	start_daemon(&c, 1, NULL);
@@ -383,7 +383,7 @@ static void bad_recipe_on_sighup_is_rejected(void **state)
 {
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
-	struct cell c;
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
 	cell_init(&c, "sighup");
 	/* a copy of the recipe in the test's folder, its model paths made absolute */
 	snprintf(c.recipe, sizeof c.recipe, "%.150s/recipe.json", c.dir);
@@ -411,7 +411,7 @@ static void notify_socket_gets_ready_and_watchdog(void **state)
 {
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
-	struct cell c;
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
 	cell_init(&c, "notify");
 	char path[100];
 	snprintf(path, sizeof path, "%.80s/notify.sock", c.dir);
