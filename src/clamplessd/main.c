@@ -93,8 +93,11 @@ int daemon_reload(struct daemon *d)
 	int rc = daemon_load_recipe(d, &r, &m, &meshes);
 	if (rc < 0) {
 		cl_err("reload rejected, keeping recipe %s: %s", d->recipe->name, cl_err_msg());
-		if (d->journal)
-			cl_journal_append(d->journal, "reload_rejected", json_pack("{s:s}", "why", cl_err_msg()));
+		if (d->journal) {
+			json_t *why = json_pack("{s:s, s:I}", "why", cl_err_msg(), "cycle", (json_int_t)d->cycle);
+			cl_journal_append(d->journal, "reload_rejected", why); /* append copies; it does not take why */
+			json_decref(why);
+		}
 	} else {
 		daemon_free_models(d->recipe, d->matcher, d->meshes);
 		d->recipe = r;
