@@ -17,33 +17,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* Allocation counter: the Makefile links this test with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,
- * --wrap=aligned_alloc, so every allocation made by the library's code passes here. */
-static int n_alloc;
-void *__real_malloc(size_t n);
-void *__real_calloc(size_t n, size_t m);
-void *__real_realloc(void *p, size_t n);
-void *__real_aligned_alloc(size_t a, size_t n);
-void *__wrap_malloc(size_t n)
-{
-	n_alloc++;
-	return __real_malloc(n);
-}
-void *__wrap_calloc(size_t n, size_t m)
-{
-	n_alloc++;
-	return __real_calloc(n, m);
-}
-void *__wrap_realloc(void *p, size_t n)
-{
-	n_alloc++;
-	return __real_realloc(p, n);
-}
-void *__wrap_aligned_alloc(size_t a, size_t n)
-{
-	n_alloc++;
-	return __real_aligned_alloc(a, n);
-}
+#include "support/alloc_count.h" /* n_alloc counts the library's allocations */
 
 static uint64_t n_items(void)
 {

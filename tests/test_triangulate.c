@@ -16,33 +16,7 @@
 
 #define assert_near(a, b, tol) assert_true(fabs((double)(a) - (double)(b)) <= (tol))
 
-/* Allocation counter: the Makefile links this test with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,
- * --wrap=aligned_alloc, so every allocation made by the library's code passes here. */
-static int n_alloc;
-void *__real_malloc(size_t n);
-void *__real_calloc(size_t n, size_t m);
-void *__real_realloc(void *p, size_t n);
-void *__real_aligned_alloc(size_t a, size_t n);
-void *__wrap_malloc(size_t n)
-{
-	n_alloc++;
-	return __real_malloc(n);
-}
-void *__wrap_calloc(size_t n, size_t m)
-{
-	n_alloc++;
-	return __real_calloc(n, m);
-}
-void *__wrap_realloc(void *p, size_t n)
-{
-	n_alloc++;
-	return __real_realloc(p, n);
-}
-void *__wrap_aligned_alloc(size_t a, size_t n)
-{
-	n_alloc++;
-	return __real_aligned_alloc(a, n);
-}
+#include "support/alloc_count.h" /* n_alloc counts the library's allocations */
 
 /* The simulated cell's geometry (config/sim.conf): pallet in the robot base, laser in the flange. */
 static cl_tf T_P_L_at(double flange_x_P)
