@@ -187,6 +187,35 @@ double soft_score(const Model &m, const float *pts, size_t n, size_t step, const
 	return s;
 }
 
+double soft_score_exact(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau)
+{
+	if (m.stri.empty())
+		return soft_score(m, pts, n, step, T, tau);
+	Pose Ti = T.inverse();
+	float R[9], t[3];
+	for (int r = 0; r < 3; r++) {
+		for (int c = 0; c < 3; c++)
+			R[3 * r + c] = (float)Ti.R(r, c);
+		t[r] = (float)Ti.t[r];
+	}
+	const float inv2 = (float)(1.0 / (tau * tau));
+	double s = 0;
+	if (step < 1)
+		step = 1;
+	for (size_t i = 0; i < n; i += step) {
+		const float *p = &pts[3 * i];
+		float q[3] = { R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + t[0], R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1],
+			       R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + t[2] },
+		      c[3], nm[3], d;
+		if (!closest_on_mesh(m, q, c, nm, &d))
+			continue;
+		float u = 1 - d * d * inv2;
+		if (u > 0)
+			s += u;
+	}
+	return s;
+}
+
 void view_check(const Model &m, const Scene &s, const Pose &T, ViewCheck *out)
 {
 	*out = ViewCheck();
@@ -272,7 +301,33 @@ struct Cand {
 	Pose T; /* T_Q_M */
 	double score;
 	bool planar; /* from a resting face: refined in x, y, yaw only (the part lies on the pallet) */
+	int face;    /* the resting face it came from, -1 for a PCA frame */
 };
+
+/* The view check of a resting-face pose, quick enough for every hypothesis: the face's top-view cells against
+ * the scene's height map. min(1, coverage / 0.6) * (1 - see-through fraction of the inner cells). Hypotheses
+ * that explain every point of a fragment tie on their soft score; this is what tells them apart. */
+double quick_view(const RestFace &f, const Scene &s, const Pose &T_Q_M)
+{
+	if (s.hnx == 0 || f.cz.empty())
+		return 1;
+	const Pose P = T_Q_M * f.T_S_M.inverse(); /* T_Q_S: a yaw and a translation */
+	const double c = P.R(0, 0), sn = P.R(1, 0), inv = 1.0 / s.voxel;
+	int cov = 0, see = 0, inner = 0;
+	const size_t n = f.cz.size();
+	for (size_t k = 0; k < n; k++) {
+		double x = P.t[0] + c * f.cx[k] - sn * f.cy[k], y = P.t[1] + sn * f.cx[k] + c * f.cy[k], z = P.t[2] + f.cz[k];
+		float hs = s.height((int)std::floor((x - s.hx0) * inv), (int)std::floor((y - s.hy0) * inv));
+		if (std::isnan(hs))
+			continue;
+		cov += std::fabs(hs - z) <= 1.5;
+		if (f.cin[k]) {
+			inner++;
+			see += hs < z - 3.0;
+		}
+	}
+	return std::min(1.0, cov / (0.6 * n)) * (1 - (inner ? (double)see / inner : 0));
+}
 
 /* The lowest point of the model at T (over a subsample of its surface). */
 double lowest(const Model &m, const Pose &T)
@@ -447,20 +502,17 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 	const double vox = s.voxel, tau = std::max(1.0, 0.5 * vox);
 	size_t rcells = rs.ncells; /* to tell a whole part from a fragment */
 	std::vector<Cand> c;
-	auto add = [&](const Pose &T, bool planar) {
+	auto add = [&](const Pose &T, int face) {
 		Pose X = T;
+		bool planar = face >= 0;
 		icp(m, sub.data(), ns, 1, X, 4, 4 * vox, 1.5 * vox, planar, -1);
-		c.push_back({ mi, X, soft_score(m, sub.data(), ns, 1, X, tau), planar });
-		if (getenv("CL_MATCH_TRACE"))
-			cl_debug("hyp model %d: t0 %.1f %.1f %.1f -> %.1f %.1f %.1f score %.1f/%zu", mi, T.t[0], T.t[1], T.t[2], X.t[0],
-				 X.t[1], X.t[2], c.back().score, ns);
+		double sc = soft_score(m, sub.data(), ns, 1, X, tau);
+		if (planar)
+			sc *= quick_view(m.faces[face], s, X);
+		c.push_back({ mi, X, sc, planar, face });
 	};
-	if (getenv("CL_MATCH_TRACE"))
-		cl_debug("hypotheses model %d: region %zu voxels, top %.2f, %zu cells, angle %.1f aniso %.2f", mi, region.size(),
-			 rs.top, rs.ncells, rs.angle * 180 / M_PI, rs.aniso);
-	for (const RestFace &f : m.faces) {
-		if (getenv("CL_MATCH_TRACE"))
-			cl_debug("  face height %.2f cells %d aniso %.2f", f.height, f.mcells, f.aniso);
+	for (size_t fi = 0; fi < m.faces.size(); fi++) {
+		const RestFace &f = m.faces[fi];
 		bool fragment = vote_all || (double)rcells < 0.8 * f.mcells;
 		if (vote_all) {
 			/* several parts: the face's top height must be well populated somewhere in the region */
@@ -470,7 +522,20 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 			if (at < 0.1 * f.mcells)
 				continue;
 		} else if (std::fabs(f.height - rs.top) > std::max(2.5, 0.08 * f.height)) {
-			continue;
+			/* lower than the face's top: a fragment of it only when the region's heights are heights the face
+			 * has (an upright bracket's base leg, cut off from its upright's top by the wall no camera above
+			 * sees) */
+			if (rs.top > f.height + 2.5 || f.cz.empty())
+				continue;
+			size_t on = 0, tot = 0;
+			for (size_t i = 0; i < region.size(); i += std::max<size_t>(1, region.size() / 200), tot++) {
+				float z = s.vc[3 * (size_t)region[i] + 2];
+				auto it = std::lower_bound(f.cz.begin(), f.cz.end(), z - 1.0f);
+				on += it != f.cz.end() && *it <= z + 1.0f;
+			}
+			if (on < 0.9 * tot)
+				continue;
+			fragment = true;
 		}
 		std::vector<double> yaws;
 		double y0 = rs.angle - f.top_angle;
@@ -503,7 +568,7 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 				Vec3 tc = T.R * Vec3(f.top_cx, f.top_cy, 0);
 				T.t = Vec3(rs.cx - tc[0], rs.cy - tc[1], 0);
 			}
-			add(T * f.T_S_M, true);
+			add(T * f.T_S_M, (int)fi);
 		}
 	}
 	/* PCA frames: the four proper sign choices */
@@ -513,7 +578,7 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 		Pose T;
 		T.R = rs.U * D * m.pca.transpose();
 		T.t = rs.c - T.R * m.centroid;
-		add(T, false);
+		add(T, -1);
 	}
 	std::stable_sort(c.begin(), c.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
 	int kept = 0;
@@ -751,16 +816,52 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 
 namespace {
 
-void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, bool planar, Fine &f)
+typedef std::vector<std::pair<int, Pose>> Found; /* the cluster's detections so far: model, T_Q_M */
+
+/* Drop the points that lie on a part already found (within 0.3 mm of its surface, exactly): a touching
+ * neighbour's edge would otherwise pull this part's outline towards it. */
+void drop_owned(const Matcher &mt, const Found &found, std::vector<float> &pts)
+{
+	for (const auto &fd : found) {
+		const Model &o = mt.models[fd.first];
+		const Pose Oi = fd.second.inverse();
+		const Vec3 oc = fd.second * o.centroid;
+		const double r2 = (o.radius + 1) * (o.radius + 1);
+		size_t w = 0;
+		for (size_t i = 0; i < pts.size(); i += 3) {
+			Vec3 p(pts[i], pts[i + 1], pts[i + 2]);
+			bool owned = false;
+			if ((p - oc).squaredNorm() <= r2) {
+				Vec3 q = Oi * p;
+				float qq[3] = { (float)q[0], (float)q[1], (float)q[2] }, c[3], n[3], d;
+				Corr cr;
+				if (!o.stri.empty())
+					owned = closest_on_mesh(o, qq, c, n, &d) && std::fabs(d) < 0.3f;
+				else
+					owned = corr(o, qq[0], qq[1], qq[2], &cr) && cr.dist < 0.3f;
+			}
+			if (!owned) {
+				pts[w] = pts[i];
+				pts[w + 1] = pts[i + 1];
+				pts[w + 2] = pts[i + 2];
+				w += 3;
+			}
+		}
+		pts.resize(w);
+	}
+}
+
+/* The fine stage from a pose near the truth: exact closest points on the mesh (the grid's lateral slack blurs
+ * the outline by a millimetre), then both ways on the points near the result, then the fit's statistics. */
+void polish(const Matcher &mt, int mi, const Scene &s, bool planar, const Found &found, Fine &f)
 {
 	const Model &m = mt.models[mi];
 	const cl_match_params &p = mt.p;
-	f.T = T0;
-	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 	size_t n = f.pts.size() / 3;
-	icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), planar, -1);
+	icp(m, f.pts.data(), n, 1, f.T, 4, 1.0, std::max(0.3, p.inlier_mm), planar, 0);
 	/* the points near the refined pose, once more */
 	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
+	drop_owned(mt, found, f.pts);
 	n = f.pts.size() / 3;
 	icp_both_ways(m, f.pts, f.T, 8, std::max(0.3, p.inlier_mm), planar);
 	Pose Ti = f.T.inverse();
@@ -778,6 +879,57 @@ void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, bool plan
 	f.rms = in ? std::sqrt(ss / in) : 1e9;
 	f.frac = n ? (double)in / n : 0;
 	view_check(m, s, f.T, &f.vc);
+}
+
+void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, int face, const Found &found, Fine &f)
+{
+	const Model &m = mt.models[mi];
+	const cl_match_params &p = mt.p;
+	const bool planar = face >= 0;
+	f.T = T0;
+	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
+	drop_owned(mt, found, f.pts);
+	size_t n = f.pts.size() / 3;
+	if (planar && m.faces[face].aniso < 1.15 && n >= 50) {
+		/* a round footprint (a pin on its end): its yaw hangs on a small feature (the flat) that the coarse
+		 * stages, on voxel centroids, see only to ~10 degrees, and the fine ICP's basin is a few. Starts
+		 * 2.5 degrees apart about the part's axis, each refined exactly on the full-resolution points. */
+		const size_t step = std::max<size_t>(1, n / 300);
+		Vec3 axis_pt = f.T * m.centroid;
+		Pose best_T = f.T;
+		double best_s = -1;
+		for (int k = -8; k <= 8; k++) {
+			Pose X = f.T;
+			Mat3 Rz = rot_z(k * 2.5 * M_PI / 180);
+			X.R = Rz * X.R;
+			X.t = Rz * (X.t - axis_pt) + axis_pt;
+			icp(m, f.pts.data(), n, step, X, 5, 1.5, std::max(0.3, p.inlier_mm), true, 0);
+			double sc = soft_score_exact(m, f.pts.data(), n, step, X, p.inlier_mm);
+			if (sc > best_s) {
+				best_s = sc;
+				best_T = X;
+			}
+		}
+		f.T = best_T;
+	}
+	/* the closest-sample grid first: its lateral slack widens the basin */
+	icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), planar, -1);
+	polish(mt, mi, s, planar, found, f);
+}
+
+/* A detection's pose and fit statistics from a fine fit (its model, margin and ambiguity set). */
+void set_fit(const Matcher &mt, const Scene &s, const Fine &f, cl_detection *d)
+{
+	const cl_match_params &p = mt.p;
+	Pose TP = nearest_equivalent(mt.models[d->model], s.T_P_Q * f.T, Mat3::Identity());
+	d->T_P_M = tf_from_pose(TP);
+	d->rms_mm = f.rms;
+	d->inlier_frac = f.frac;
+	d->n_inliers = f.inliers;
+	d->coverage = f.vc.coverage();
+	double cf = std::min(1.0, d->coverage / 0.6) * d->inlier_frac * std::exp(-std::pow(d->rms_mm / (2 * p.max_rms_mm), 2)) *
+		    std::min(1.0, d->margin / (3 * std::max(1e-6, p.ambiguity_margin)));
+	d->confidence = std::max(0.0, std::min(1.0, cf));
 }
 
 /* The comparable score of a pose on a fixed point set: soft inliers less the see-through cells (in points). */
@@ -836,6 +988,8 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 	const std::vector<int32_t> &all = s.clusters[ci];
 	std::vector<char> active(all.size(), 1);
 	const double vox = s.voxel;
+	Found found;
+	std::vector<char> found_planar;
 	for (int round = 0; round < 16; round++) {
 		std::vector<int32_t> A;
 		for (size_t i = 0; i < all.size(); i++)
@@ -846,8 +1000,8 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 		/* hypotheses from the whole set; when none is acceptable and the set may hold several parts, from local
 		 * regions around random seeds as well (touching parts) */
 		std::vector<Cand> cands;
-		int chosen = -1;
-		Fine best;
+		int chosen = -1, fallback = -1;
+		Fine best, fallback_fit;
 		for (int pass = 0; pass < 2 && chosen < 0; pass++) {
 			size_t before = cands.size();
 			for (int mi = 0; mi < (int)mt.models.size(); mi++) {
@@ -870,12 +1024,11 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			for (Cand &c : nc) {
 				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, 4, 2 * vox, 1.5 * tau, c.planar, -1);
 				c.score = soft_score(mt.models[c.model], cs.data(), ncs, 2, c.T, tau);
+				if (c.face >= 0)
+					c.score *= quick_view(mt.models[c.model].faces[c.face], s, c.T);
 				/* parts rest on the pallet: a floating or sunken pose is no candidate */
 				if (std::fabs(lowest(mt.models[c.model], c.T)) > p.max_lift_mm + 2 * vox)
 					c.score = -1;
-				if (getenv("CL_MATCH_TRACE"))
-					cl_debug("stage A: model %d planar %d t %.2f %.2f %.2f lowest %.2f score %.1f", c.model, c.planar,
-						 c.T.t[0], c.T.t[1], c.T.t[2], lowest(mt.models[c.model], c.T), c.score);
 			}
 			std::stable_sort(nc.begin(), nc.end(), [](const Cand &a, const Cand &b) { return a.score > b.score; });
 			if (nc.size() > (size_t)p.keep_hypotheses + 1)
@@ -905,18 +1058,33 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			/* the best acceptable of the first few */
 			for (int k = 0; k < (int)nc.size() && k < 3; k++) {
 				Fine f;
-				refine(mt, nc[k].model, s, nc[k].T, nc[k].planar, f);
+				refine(mt, nc[k].model, s, nc[k].T, nc[k].face, found, f);
 				cl_debug("match: cluster %d cand %d fine: rms %.3f inliers %d frac %.2f cov %.2f see %.2f cont %.2f z %.2f",
 					 ci, k, f.rms, f.inliers, f.frac, f.vc.coverage(), f.vc.see_frac(), f.vc.cont_frac(), f.vc.min_z);
 				if (f.rms <= p.max_rms_mm && f.vc.coverage() >= p.min_coverage &&
 				    f.vc.see_frac() <= p.max_see_through && f.vc.cont_frac() <= p.max_continuation &&
 				    std::fabs(f.vc.min_z) <= p.max_lift_mm && f.inliers >= 50) {
+					/* pass 0's hypotheses come from the whole set's centroid and axes: on a set of several
+					 * touching parts a pose straddling two can pass, less cleanly than a part's own. Such
+					 * a fit waits for pass 1's votes and is taken only when they find nothing. */
+					bool clean = f.frac >= 0.93 && f.vc.coverage() >= 0.9 && f.vc.see_frac() <= 0.02;
+					if (pass == 0 && !clean) {
+						if (fallback < 0) {
+							fallback = (int)cands.size() + k;
+							fallback_fit = std::move(f);
+						}
+						continue;
+					}
 					chosen = (int)cands.size() + k;
 					best = std::move(f);
 					break;
 				}
 			}
 			cands.insert(cands.end(), nc.begin(), nc.end());
+		}
+		if (chosen < 0 && fallback >= 0) {
+			chosen = fallback;
+			best = std::move(fallback_fit);
 		}
 		if (chosen < 0) {
 			auto comps = components(s, A, p.min_cluster_voxels);
@@ -969,31 +1137,50 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			icp(cm, best.pts.data(), best.pts.size() / 3, 2, T2, 6, 1.5, std::max(0.3, p.inlier_mm), c.planar, -1);
 			if (c.model == cands[chosen].model && !distinct(bm, T2, best.T, 3 * M_PI / 180, 2.0))
 				continue;
+			/* a pose sunk into the pallet is no rival (a pin on its flat, rolled about its axis, fits the
+			 * visible half of the cylinder as well, but its flat's edge would be under the pallet's top) */
+			if (lowest(cm, T2) < -0.25)
+				continue;
 			s2 = std::max(s2, final_score(cm, s, best.pts, T2, p.inlier_mm, best.vc));
 			break;
 		}
 		cl_debug("match: cluster %d: s1 %.1f s2 %.1f", ci, s1, s2);
 		cl_detection d{};
 		d.model = cands[chosen].model;
-		Pose TP = nearest_equivalent(bm, s.T_P_Q * best.T, Mat3::Identity());
-		d.T_P_M = tf_from_pose(TP);
-		d.rms_mm = best.rms;
-		d.inlier_frac = best.frac;
-		d.n_inliers = best.inliers;
-		d.coverage = best.vc.coverage();
 		d.margin = s1 > 0 ? std::max(0.0, std::min(1.0, 1 - s2 / s1)) : 0;
 		d.ambiguous = d.margin < p.ambiguity_margin;
-		double cf = std::min(1.0, d.coverage / 0.6) * d.inlier_frac * std::exp(-std::pow(d.rms_mm / (2 * p.max_rms_mm), 2)) *
-			    std::min(1.0, d.margin / (3 * std::max(1e-6, p.ambiguity_margin)));
-		d.confidence = std::max(0.0, std::min(1.0, cf));
 		d.cluster = ci;
+		set_fit(mt, s, best, &d);
 		out->dets.push_back(d);
 		out->scores.push_back(s1);
+		found.push_back({ cands[chosen].model, best.T });
+		found_planar.push_back(cands[chosen].planar);
 		if (n_expl == 0)
 			break;
 		for (size_t i = 0; i < all.size(); i++)
 			if (expl[i])
 				active[i] = 0;
+	}
+	/* touching parts: each was fitted knowing only the parts found before it, so a neighbour found later may
+	 * have lent it its edge. Once all are known, each is polished again without its neighbours' points. */
+	if (found.size() > 1) {
+		size_t first = out->dets.size() - found.size();
+		for (size_t i = 0; i < found.size(); i++) {
+			Found others;
+			for (size_t j = 0; j < found.size(); j++)
+				if (j != i)
+					others.push_back(found[j]);
+			Fine f;
+			f.T = found[i].second;
+			const Model &m = mt.models[found[i].first];
+			f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
+			drop_owned(mt, others, f.pts);
+			polish(mt, found[i].first, s, found_planar[i], others, f);
+			if (f.rms <= p.max_rms_mm && f.inliers >= 50) {
+				found[i].second = f.T;
+				set_fit(mt, s, f, &out->dets[first + i]);
+			}
+		}
 	}
 }
 

@@ -82,6 +82,7 @@ struct RestFace {
 	int mw = 0, mh = 0, mcells = 0;
 	std::vector<float> map;
 	std::vector<float> cz, cx, cy; /* the defined cells sorted by height: height, centre x, centre y */
+	std::vector<uint8_t> cin;       /* of those, 1 when all four neighbours are defined (not on the outline) */
 };
 
 struct Model {

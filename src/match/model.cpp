@@ -779,7 +779,13 @@ void model_face_maps(Model &m, double cell)
 		f.cz.clear();
 		f.cx.clear();
 		f.cy.clear();
+		f.cin.clear();
+		auto defined = [&](int ix, int iy) {
+			return ix >= 0 && iy >= 0 && ix < f.mw && iy < f.mh && !std::isnan(f.map[(size_t)iy * f.mw + ix]);
+		};
 		for (const auto &o : order) {
+			int ix = o.second % f.mw, iy = o.second / f.mw;
+			f.cin.push_back(defined(ix - 1, iy) && defined(ix + 1, iy) && defined(ix, iy - 1) && defined(ix, iy + 1));
 			f.cz.push_back(o.first);
 			f.cx.push_back((float)(f.mx0 + (o.second % f.mw + 0.5) * cell));
 			f.cy.push_back((float)(f.my0 + (o.second / f.mw + 0.5) * cell));
