@@ -12,6 +12,7 @@
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
+#include <cctype>
 #include <cstdio>
 #include <cstring>
 #include <string>
@@ -200,6 +201,78 @@ int cl_calib_load(const char *path, cl_camera_model *out, int pose_optional)
 	}
 }
 
+/* OpenCV 4.6's YAML parser never returns on some malformed files (fuzz_calib found one: an indented key, then a
+ * line like "abc-"). So a YAML camera file is first checked line by line against the shapes FileStorage writes:
+ * comments, "key: value" at the top level, indented "key: value" inside a mapping (a matrix's rows, cols, dt,
+ * data), and continuation lines of an open [ ... ] list. Anything else is refused with its line number, before
+ * OpenCV sees the file. */
+static bool is_key_line(const char *l, const char *end)
+{
+	const char *p = l;
+	if (p == end || !(std::isalpha((unsigned char)*p) || *p == '_'))
+		return false;
+	while (p < end && (std::isalnum((unsigned char)*p) || *p == '_' || *p == '-'))
+		p++;
+	return p < end && *p == ':' && (p + 1 == end || p[1] == ' ' || p[1] == '\t');
+}
+
+static int yaml_precheck(const char *path, const std::string &text)
+{
+	int depth = 0; /* open [ and { of a flow list or map */
+	size_t pos = 0;
+	for (int line = 1; pos < text.size(); line++) {
+		size_t nl = text.find('\n', pos);
+		if (nl == std::string::npos)
+			nl = text.size();
+		const char *b = text.data() + pos, *e = text.data() + nl;
+		pos = nl + 1;
+		if (e > b && e[-1] == '\r')
+			e--;
+		for (const char *c = b; c < e; c++)
+			if (*c == '\0' || ((unsigned char)*c < 0x20 && *c != '\t'))
+				return cl_errorf(-CL_EFORMAT, "%s:%d: control character in a YAML camera file", path, line);
+		const char *t = b;
+		while (t < e && (*t == ' ' || *t == '\t'))
+			t++;
+		bool ok;
+		if (depth > 0)
+			ok = true; /* inside a flow list: its own brackets are counted below */
+		else if (t == e || *t == '#')
+			ok = true;
+		else if (line == 1)
+			ok = e - b >= 5 && std::strncmp(b, "%YAML", 5) == 0;
+		else if (e - b == 3 && std::strncmp(b, "---", 3) == 0)
+			ok = true;
+		else
+			ok = is_key_line(t, e);
+		if (!ok)
+			return cl_errorf(-CL_EFORMAT,
+					 "%s:%d: not a line of a camera file (expected \"key: value\", a matrix's indented "
+					 "\"rows: N\" / \"data: [ ... ]\", or a comment)",
+					 path, line);
+		bool quoted = false;
+		for (const char *c = t; c < e; c++) {
+			if (*c == '"')
+				quoted = !quoted;
+			else if (quoted)
+				continue;
+			else if (*c == '#' && depth == 0 && (c == t || c[-1] == ' '))
+				break;
+			else if (*c == '[' || *c == '{')
+				depth++;
+			else if (*c == ']' || *c == '}') {
+				if (--depth < 0)
+					return cl_errorf(-CL_EFORMAT, "%s:%d: unbalanced '%c'", path, line, *c);
+			}
+		}
+		if (depth > 64)
+			return cl_errorf(-CL_EFORMAT, "%s:%d: lists nested too deep", path, line);
+	}
+	if (depth != 0)
+		return cl_errorf(-CL_EFORMAT, "%s: a [ ... ] list is not closed at the end of the file", path);
+	return 0;
+}
+
 static int load_model(const char *path, cl_camera_model *out, int pose_optional)
 {
 	if (!path || !out)
@@ -207,7 +280,26 @@ static int load_model(const char *path, cl_camera_model *out, int pose_optional)
 	FILE *f = std::fopen(path, "r");
 	if (!f)
 		return cl_errorf(-errno, "%s: cannot open: %s", path, std::strerror(errno));
+	std::string text;
+	{
+		char buf[65536];
+		size_t k;
+		while ((k = std::fread(buf, 1, sizeof buf, f)) > 0) {
+			text.append(buf, k);
+			if (text.size() > (16u << 20)) {
+				std::fclose(f);
+				return cl_errorf(-CL_EFORMAT, "%s: larger than 16 MB: not a camera file", path);
+			}
+		}
+	}
 	std::fclose(f);
+	/* YAML (what clamplessctl calib writes) is checked first; XML and JSON go to OpenCV as they are */
+	size_t first = text.find_first_not_of(" \t\r\n");
+	if (first != std::string::npos && text[first] != '<' && text[first] != '{') {
+		int rc = yaml_precheck(path, text);
+		if (rc < 0)
+			return rc;
+	}
 	cv::FileStorage fs;
 	try {
 		if (!fs.open(path, cv::FileStorage::READ))

@@ -15,6 +15,7 @@
 #include "clampless/log.h"
 
 #include <stdio.h>
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 #include <unistd.h>
@@ -162,6 +163,44 @@ static void calib_matrix_size_lies(void **state)
 	free(path);
 }
 
+/* fuzz_calib: OpenCV 4.6's FileStorage::open never returned on a 403-byte mangled camera file (reduced: an
+ * indented key, then a line like "abc-"; tests/fuzz/regressions/calib_opencv_slow_open.yml). Now the YAML is
+ * checked line by line first and the bad line named; OpenCV never sees it. */
+static void calib_opencv_endless_parse(void **state)
+{
+	(void)state;
+	static const char reduced[] = "%YAML:1.0\n s:3\nncv-\n";
+	char *path = write_temp(reduced, sizeof reduced - 1, ".yml");
+	cl_camera_model m;
+	assert_int_equal(cl_calib_load(path, &m, 1), -CL_EFORMAT);
+	assert_non_null(strstr(cl_err_msg(), path));
+	assert_non_null(strstr(cl_err_msg(), ":2:"));
+	unlink(path);
+	free(path);
+	assert_int_equal(cl_calib_load("tests/fuzz/regressions/calib_opencv_slow_open.yml", &m, 1),
+			 -CL_EFORMAT);
+	assert_non_null(strstr(cl_err_msg(), "calib_opencv_slow_open.yml:6:"));
+	/* what the check lets through: comments, blank lines, a list over several lines, CRLF line ends */
+	static const char fine[] = "%YAML:1.0\r\n---\r\n# a comment\r\n\r\nimage_width: 64 # trailing\r\n"
+				   "image_height: 48\r\ncamera_matrix: !!opencv-matrix\r\n   rows: 3\r\n   cols: 3\r\n"
+				   "   dt: d\r\n   data: [ 100., 0., 31.5,\r\n       0., 100., 23.5,\r\n"
+				   "       0., 0., 1. ]\r\ndistortion_coefficients: !!opencv-matrix\r\n   rows: 1\r\n"
+				   "   cols: 5\r\n   dt: d\r\n   data: [ 0., 0., 0., 0., 0. ]\r\n";
+	path = write_temp(fine, sizeof fine - 1, ".yml");
+	assert_int_equal(cl_calib_load(path, &m, 1), 0);
+	assert_int_equal(m.width, 64);
+	assert_true(fabs(m.fx - 100.0) < 1e-12);
+	unlink(path);
+	free(path);
+	/* an unclosed list runs to the end of the file */
+	static const char open_list[] = "%YAML:1.0\nimage_width: 64\nimage_height: 48\nx: [ 1, 2,\n";
+	path = write_temp(open_list, sizeof open_list - 1, ".yml");
+	assert_int_equal(cl_calib_load(path, &m, 1), -CL_EFORMAT);
+	assert_non_null(strstr(cl_err_msg(), "not closed"));
+	unlink(path);
+	free(path);
+}
+
 int main(void)
 {
 	cl_log_set_level(CL_LOG_ERR);
@@ -169,6 +208,7 @@ int main(void)
 		cmocka_unit_test(calib_root_not_map),
 		cmocka_unit_test(calib_matrix_size_lies),
 		cmocka_unit_test(calib_std_exception),
+		cmocka_unit_test(calib_opencv_endless_parse),
 		cmocka_unit_test(modbus_status_pose_out_of_range),
 		cmocka_unit_test(config_unterminated_string),
 	};
