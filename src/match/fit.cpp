@@ -452,14 +452,21 @@ static bool vote_offset(const RestFace &f, const std::vector<Vec3> &pr, double *
 		return false;
 	std::vector<uint16_t> acc((size_t)aw * ah, 0);
 	const double ic = 1.0 / c;
+	const float *cxs = f.cxs.data(), *cys = f.cys.data();
 	for (const Vec3 &p : pr) {
-		/* only the map cells of this point's height (the cells are sorted by height) */
+		/* only the map cells of this point's height (the cells are sorted by height); in cell units, the
+		 * accumulator's origin subtracted once: the inner loop is a subtraction and a truncation an axis */
 		size_t lo = std::lower_bound(f.cz.begin(), f.cz.end(), (float)p[2] - 1.5f) - f.cz.begin();
 		size_t hi = std::upper_bound(f.cz.begin(), f.cz.end(), (float)p[2] + 1.5f) - f.cz.begin();
+		const float px = (float)((p[0] - ax0) * ic), py = (float)((p[1] - ay0) * ic);
+		uint16_t *a = acc.data();
 		for (size_t k = lo; k < hi; k++) {
-			int ai = (int)((p[0] - f.cx[k] - ax0) * ic), aj = (int)((p[1] - f.cy[k] - ay0) * ic);
-			if (ai >= 0 && aj >= 0 && ai < aw && aj < ah)
-				acc[(size_t)aj * aw + ai]++;
+			float fx = px - cxs[k], fy = py - cys[k];
+			if (fx >= 0 && fy >= 0) {
+				int ai = (int)fx, aj = (int)fy;
+				if (ai < aw && aj < ah)
+					a[(size_t)aj * aw + ai]++;
+			}
 		}
 	}
 	int best = -1, bi = 0, bj = 0;
@@ -525,7 +532,7 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 			/* lower than the face's top: a fragment of it only when the region's heights are heights the face
 			 * has (an upright bracket's base leg, cut off from its upright's top by the wall no camera above
 			 * sees) */
-			if (rs.top > f.height + 2.5 || f.cz.empty())
+			if (rs.top > f.height + 2.5 || f.cz.empty() || (double)rcells > 1.1 * f.mcells)
 				continue;
 			size_t on = 0, tot = 0;
 			for (size_t i = 0; i < region.size(); i += std::max<size_t>(1, region.size() / 200), tot++) {
@@ -1067,7 +1074,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 					/* pass 0's hypotheses come from the whole set's centroid and axes: on a set of several
 					 * touching parts a pose straddling two can pass, less cleanly than a part's own. Such
 					 * a fit waits for pass 1's votes and is taken only when they find nothing. */
-					bool clean = f.frac >= 0.93 && f.vc.coverage() >= 0.9 && f.vc.see_frac() <= 0.02;
+					bool clean = f.frac >= 0.93 && f.vc.see_frac() <= 0.02;
 					if (pass == 0 && !clean) {
 						if (fallback < 0) {
 							fallback = (int)cands.size() + k;

@@ -179,6 +179,17 @@ bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], f
 	int32_t si = nearest_sample(m, q[0], q[1], q[2]);
 	if (si < 0)
 		return false;
+	if (!m.near_edge[si]) {
+		/* inside a face, away from its edges: the sample's own facet is the closest; its plane is exact */
+		const float *sp = &m.pts[3 * (size_t)si], *sn = &m.nrm[3 * (size_t)si];
+		float dd = sn[0] * (q[0] - sp[0]) + sn[1] * (q[1] - sp[1]) + sn[2] * (q[2] - sp[2]);
+		for (int i = 0; i < 3; i++) {
+			n[i] = sn[i];
+			c[i] = q[i] - dd * sn[i];
+		}
+		*d = dd;
+		return true;
+	}
 	uint32_t cand[9];
 	int nc = 0;
 	cand[nc++] = m.stri[si];
@@ -401,6 +412,19 @@ int model_finish(Model &m, double spacing)
 					m.nbr[8 * i + w++] = ids[i * k + j];
 			while (w < 8)
 				m.nbr[8 * i + w++] = (int32_t)i;
+		}
+		/* near an edge: the edge band grown by three steps over the neighbour graph (about 1.5 mm) */
+		m.near_edge = m.edge;
+		for (int round = 0; round < 3; round++) {
+			std::vector<uint8_t> grown(m.near_edge);
+			for (size_t i = 0; i < n; i++)
+				if (!grown[i])
+					for (int j = 0; j < 8; j++)
+						if (m.near_edge[m.nbr[8 * i + j]]) {
+							grown[i] = 1;
+							break;
+						}
+			m.near_edge.swap(grown);
 		}
 	}
 	return build_grid(m, spacing);
@@ -780,6 +804,8 @@ void model_face_maps(Model &m, double cell)
 		f.cx.clear();
 		f.cy.clear();
 		f.cin.clear();
+		f.cxs.clear();
+		f.cys.clear();
 		auto defined = [&](int ix, int iy) {
 			return ix >= 0 && iy >= 0 && ix < f.mw && iy < f.mh && !std::isnan(f.map[(size_t)iy * f.mw + ix]);
 		};
@@ -789,6 +815,8 @@ void model_face_maps(Model &m, double cell)
 			f.cz.push_back(o.first);
 			f.cx.push_back((float)(f.mx0 + (o.second % f.mw + 0.5) * cell));
 			f.cy.push_back((float)(f.my0 + (o.second / f.mw + 0.5) * cell));
+			f.cxs.push_back((float)(f.cx.back() / cell));
+			f.cys.push_back((float)(f.cy.back() / cell));
 		}
 	}
 }
