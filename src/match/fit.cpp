@@ -460,7 +460,10 @@ static bool vote_offset(const RestFace &f, const std::vector<Vec3> &pr, double *
 		size_t hi = std::upper_bound(f.cz.begin(), f.cz.end(), (float)p[2] + 1.5f) - f.cz.begin();
 		const float px = (float)((p[0] - ax0) * ic), py = (float)((p[1] - ay0) * ic);
 		uint16_t *a = acc.data();
-		for (size_t k = lo; k < hi; k++) {
+		/* a large face at one height (a plate's top): a spread subset of its cells votes as well (the peak and
+		 * the background thin alike), at a fraction of the cost */
+		const size_t stride = std::max<size_t>(1, (hi - lo) / 600);
+		for (size_t k = lo; k < hi; k += stride) {
 			float fx = px - cxs[k], fy = py - cys[k];
 			if (fx >= 0 && fy >= 0) {
 				int ai = (int)fx, aj = (int)fy;

@@ -93,7 +93,8 @@ struct Model {
 	ClosestGrid grid;
 	std::vector<int32_t> nbr;    /* the 8 nearest samples of each sample (FLANN kd-tree, at load) */
 	std::vector<uint8_t> edge;   /* 1: a sample within ~1 mm of a sharp edge (a neighbour's normal > 30 deg off) */
-	std::vector<uint8_t> near_edge; /* the edge band grown to ~1.5 mm: beyond it a facet's plane is the closest */
+	std::vector<uint8_t> near_edge; /* the edge band grown to ~2 mm: beyond it a facet's plane is the closest */
+	std::vector<uint8_t> flat;   /* 1: all 8 neighbours on this sample's plane (a large flat facet) */
 	std::vector<uint32_t> stri;  /* mesh models: the triangle each sample lies on */
 	std::vector<float> tris;     /* mesh models: 9 floats a triangle (M), for exact closest points */
 	double lat_mm = 0;           /* lateral slack of a grid lookup (half a cell diagonal + sample spacing) */

@@ -176,9 +176,12 @@ bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], f
 {
 	if (m.stri.empty())
 		return false;
-	int32_t si = nearest_sample(m, q[0], q[1], q[2]);
+	int32_t si = m.grid.lookup(q[0], q[1], q[2]);
 	if (si < 0)
 		return false;
+	/* on a large flat facet, away from edges, the grid's sample is as good as the nearest: same plane */
+	if (!m.flat[si] || m.near_edge[si])
+		si = nearest_sample(m, q[0], q[1], q[2]);
 	if (!m.near_edge[si]) {
 		/* inside a face, away from its edges: the sample's own facet is the closest; its plane is exact */
 		const float *sp = &m.pts[3 * (size_t)si], *sn = &m.nrm[3 * (size_t)si];
@@ -413,9 +416,21 @@ int model_finish(Model &m, double spacing)
 			while (w < 8)
 				m.nbr[8 * i + w++] = (int32_t)i;
 		}
-		/* near an edge: the edge band grown by three steps over the neighbour graph (about 1.5 mm) */
+		/* flat: every neighbour on the same plane (a curved surface's facets differ by degrees) */
+		m.flat.assign(n, 1);
+		for (size_t i = 0; i < n; i++) {
+			const float *ni = &m.nrm[3 * i], *pi = &m.pts[3 * i];
+			for (int j = 0; j < 8 && m.flat[i]; j++) {
+				const float *no = &m.nrm[3 * (size_t)m.nbr[8 * i + j]], *po = &m.pts[3 * (size_t)m.nbr[8 * i + j]];
+				float off = ni[0] * (po[0] - pi[0]) + ni[1] * (po[1] - pi[1]) + ni[2] * (po[2] - pi[2]);
+				if (ni[0] * no[0] + ni[1] * no[1] + ni[2] * no[2] < 0.99996f || std::fabs(off) > 1e-3f)
+					m.flat[i] = 0;
+			}
+		}
+		/* near an edge: the edge band grown by four steps over the neighbour graph (about 2 mm: farther than a
+		 * grid cell's sample can be from the query's face) */
 		m.near_edge = m.edge;
-		for (int round = 0; round < 3; round++) {
+		for (int round = 0; round < 4; round++) {
 			std::vector<uint8_t> grown(m.near_edge);
 			for (size_t i = 0; i < n; i++)
 				if (!grown[i])
