@@ -560,6 +560,7 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 		for (int k = 0; k < steps; k++)
 			yaws.push_back(y0 + (k + 0.5) * 2 * M_PI / steps);
 		std::vector<Vec3> pr;
+		std::vector<Pose> starts;
 		for (double yaw : yaws) {
 			Pose T;
 			T.R = rot_z(yaw);
@@ -578,8 +579,19 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 				Vec3 tc = T.R * Vec3(f.top_cx, f.top_cy, 0);
 				T.t = Vec3(rs.cx - tc[0], rs.cy - tc[1], 0);
 			}
-			add(T * f.T_S_M, (int)fi);
+			starts.push_back(T * f.T_S_M);
 		}
+		/* the short ICP only from the starts that already explain most (scored at twice the voxel): the
+		 * others are other yaws of the same placement. Not on a round footprint: its yaw shows only after
+		 * the ICP (a standing pin's flat). */
+		const size_t keep = f.aniso < 1.15 ? starts.size() : 6;
+		std::vector<std::pair<double, size_t>> pre;
+		for (size_t k = 0; k < starts.size(); k++)
+			pre.push_back({ -soft_score(m, sub.data(), ns, 1, starts[k], 2 * vox), k });
+		std::stable_sort(pre.begin(), pre.end());
+		for (size_t k = 0; k < pre.size() && k < keep; k++)
+			add(starts[pre[k].second], (int)fi);
+		starts.clear();
 	}
 	/* PCA frames: the four proper sign choices */
 	const double sg[4][3] = { { 1, 1, 1 }, { 1, -1, -1 }, { -1, 1, -1 }, { -1, -1, 1 } };
@@ -900,30 +912,51 @@ void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, int face,
 	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 	drop_owned(mt, found, f.pts);
 	size_t n = f.pts.size() / 3;
-	if (planar && m.faces[face].aniso < 1.15 && n >= 50) {
+	bool scanned = planar && m.faces[face].aniso < 1.15 && n >= 50;
+	if (scanned) {
 		/* a round footprint (a pin on its end): its yaw hangs on a small feature (the flat) that the coarse
 		 * stages, on voxel centroids, see only to ~10 degrees, and the fine ICP's basin is a few. Starts
 		 * 2.5 degrees apart about the part's axis, each refined exactly on the full-resolution points. */
 		const size_t step = std::max<size_t>(1, n / 300);
-		Vec3 axis_pt = f.T * m.centroid;
-		Pose best_T = f.T;
-		double best_s = -1;
-		for (int k = -8; k <= 8; k++) {
-			Pose X = f.T;
-			Mat3 Rz = rot_z(k * 2.5 * M_PI / 180);
+		Vec3 axis_pt = Vec3::Zero(); /* the points' centroid: the footprint's, whatever the model's */
+		for (size_t i = 0; i < n; i++)
+			axis_pt += Vec3(f.pts[3 * i], f.pts[3 * i + 1], f.pts[3 * i + 2]);
+		axis_pt /= (double)n;
+		auto turned = [&](const Pose &T, double deg) {
+			Pose X = T;
+			Mat3 Rz = rot_z(deg * M_PI / 180);
 			X.R = Rz * X.R;
 			X.t = Rz * (X.t - axis_pt) + axis_pt;
-			icp(m, f.pts.data(), n, step, X, 5, 1.5, std::max(0.3, p.inlier_mm), true, 0);
-			double sc = soft_score_exact(m, f.pts.data(), n, step, X, p.inlier_mm);
-			if (sc > best_s) {
-				best_s = sc;
-				best_T = X;
-			}
+			return X;
+		};
+		/* the whole turn (the coarse stages can put the flat on the wrong side): 24 directions, each after a
+		 * short exact ICP on a few points; the best two refined from three starts each */
+		const size_t coarse = std::max<size_t>(1, n / 150);
+		std::vector<std::pair<double, int>> turn;
+		for (int k = 0; k < 24; k++) {
+			Pose X = turned(f.T, 15.0 * k);
+			icp(m, f.pts.data(), n, coarse, X, 3, 1.5, 0.6, true, 0);
+			turn.push_back({ -soft_score_exact(m, f.pts.data(), n, coarse, X, p.inlier_mm), k });
 		}
+		std::sort(turn.begin(), turn.end());
+		Pose best_T = f.T;
+		double best_s = -1;
+		for (size_t t = 0; t < 2 && t < turn.size(); t++)
+			for (int k = -1; k <= 1; k++) {
+				Pose X = turned(f.T, 15.0 * turn[t].second + 5.0 * k);
+				icp(m, f.pts.data(), n, step, X, 5, 1.5, std::max(0.3, p.inlier_mm), true, 0);
+				double sc = soft_score_exact(m, f.pts.data(), n, step, X, p.inlier_mm);
+				if (sc > best_s) {
+					best_s = sc;
+					best_T = X;
+				}
+			}
 		f.T = best_T;
 	}
-	/* the closest-sample grid first: its lateral slack widens the basin */
-	icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), planar, -1);
+	/* the closest-sample grid first: its lateral slack widens the basin (after a yaw scan, which ran exact,
+	 * it would only blur the outline the scan found) */
+	if (!scanned)
+		icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), planar, -1);
 	polish(mt, mi, s, planar, found, f);
 }
 
