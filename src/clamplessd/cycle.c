@@ -192,6 +192,8 @@ static void drain_ring(struct daemon *d)
 				cl_cloud_push(&d->cloud, xyz, NULL);
 			}
 		d->times.frames++;
+		if (p->t_ns > d->times.last_profile_ns)
+			d->times.last_profile_ns = p->t_ns;
 		d->times.dropped.no_line += p->dropped.no_line;
 		d->times.dropped.invalid += p->dropped.invalid;
 		d->times.dropped.grazing += p->dropped.grazing;
@@ -205,6 +207,7 @@ static void start_scan(struct daemon *d)
 	drain_ring(d); /* whatever was left over from before */
 	d->cloud.n = 0;
 	d->times.frames = 0;
+	d->times.last_profile_ns = 0;
 	memset(&d->times.dropped, 0, sizeof d->times.dropped);
 	cl_tf a = cycle_sweep_pose(d, d->sweep_start);
 	set_state(d, ST_SCAN_GOTO);
@@ -590,7 +593,9 @@ void cycle_tick(struct daemon *d)
 		drain_ring(d);
 		if (d->move_active && move_progress(d) == 0)
 			break;
-		if (since_ms(d) < d->settle_ms)
+		/* done when a frame taken after the robot stopped is in the cloud (every earlier one has its pose by
+		 * then: poses arrive in time order); settle_ms bounds the wait (frames that stopped coming) */
+		if (since_ms(d) < d->settle_ms && d->times.last_profile_ns < d->times.t_sweep_end)
 			break;
 		atomic_store(&d->acq.scanning, false);
 		output(d, CL_OUT_LASER, false);
