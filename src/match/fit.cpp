@@ -154,7 +154,7 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 		Mat3 Rd = ang > 1e-12 ? Mat3(Eigen::AngleAxisd(ang, w / ang)) : Mat3::Identity();
 		T.R = Rd * T.R;
 		T.t = Rd * (T.t - c) + c + v;
-		if (ang < 1e-7 && v.norm() < 1e-6)
+		if (ang < 1e-6 && v.norm() < 1e-4) /* 0.1 um: far below the noise */
 			break;
 	}
 	T.R = orthonormalize(T.R);
@@ -462,7 +462,7 @@ static bool vote_offset(const RestFace &f, const std::vector<Vec3> &pr, double *
 		uint16_t *a = acc.data();
 		/* a large face at one height (a plate's top): a spread subset of its cells votes as well (the peak and
 		 * the background thin alike), at a fraction of the cost */
-		const size_t stride = std::max<size_t>(1, (hi - lo) / 600);
+		const size_t stride = std::max<size_t>(1, (hi - lo) / 400);
 		for (size_t k = lo; k < hi; k += stride) {
 			float fx = px - cxs[k], fy = py - cys[k];
 			if (fx >= 0 && fy >= 0) {
@@ -567,7 +567,7 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 			if (fragment) {
 				Mat3 Ri = T.R.transpose();
 				pr.clear();
-				size_t want = vote_all ? 160 : 100;
+				size_t want = vote_all ? 120 : 64;
 				for (size_t i = 0; i < region.size(); i += std::max<size_t>(1, region.size() / want))
 					pr.push_back(Ri * Vec3(s.vc[3 * (size_t)region[i]], s.vc[3 * (size_t)region[i] + 1],
 							       s.vc[3 * (size_t)region[i] + 2]));
@@ -830,7 +830,7 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 		Mat3 Rd = ang > 1e-12 ? Mat3(Eigen::AngleAxisd(ang, w / ang)) : Mat3::Identity();
 		T.R = Rd * T.R;
 		T.t = Rd * (T.t - c) + c + v;
-		if (ang < 1e-8 && v.norm() < 1e-6)
+		if (ang < 1e-6 && v.norm() < 1e-4)
 			break;
 	}
 	T.R = orthonormalize(T.R);
