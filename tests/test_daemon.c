@@ -276,16 +276,15 @@ static void full_cycle_places_within_tolerance(void **state)
 		json_number_value(json_object_get(sum, "place_err_deg_mean")),
 		json_number_value(json_object_get(sum, "place_err_mm_max")),
 		json_number_value(json_object_get(sum, "place_err_deg_max")));
-	/* Every part lies as the recipe expects. What the daemon places is placed within tolerance and as it
-	 * journals it; a step may be skipped only because its part was not found or not told apart, never because
-	 * a target was refused. The plate (the paper's kind of part) is always found; the matcher still misses
-	 * brackets and mis-rolls pins at times (issue 5), so those two may be skipped or missed (a missed grip is
-	 * backed off from, then the next candidate is tried). */
+	/* Every part lies as the recipe expects and clearly in view: every step is placed, within tolerance and as
+	 * the daemon journals it; nothing skipped, no target refused. */
 	int skipped = journal_count(&c, "skipped", NULL);
 	fprintf(stderr, "full cycle: %d of 3 steps skipped (part not found)\n", skipped);
-	assert_int_equal(places + skipped, 3);
-	assert_true(places >= 1);
+	assert_int_equal(skipped, 0);
+	assert_int_equal(places, 3);
 	assert_true(place_of(r, "plate"));
+	assert_true(place_of(r, "bracket"));
+	assert_true(place_of(r, "pin"));
 	assert_int_equal(test_count_lines(c.journal, "refused"), 0);
 	assert_int_equal(places, placed_ok); /* the daemon's record and the truth agree */
 	assert_int_equal(events(r, "drop"), 0);
