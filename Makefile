@@ -17,8 +17,9 @@ TEST_PKGS := cmocka
 DEB_PKGS := build-essential pkg-config libopencv-dev libeigen3-dev libflann-dev liblz4-dev libaravis-dev \
             libusb-1.0-0-dev aravis-tools libmodbus-dev libcmocka-dev libsystemd-dev libconfig-dev \
             libjansson-dev zlib1g-dev mbpoll iproute2 util-linux python3 valgrind
-# Only the comparison benchmarks need PCL (a large install), so only `make bench` asks for it.
-DEB_BENCH_PKGS := libpcl-dev
+# Only the comparison benchmarks need PCL (a large install) and nanoflann (bench_kdtree: is it 2x FLANN on our
+# work?), so only `make bench` asks for them.
+DEB_BENCH_PKGS := libpcl-dev libnanoflann-dev
 
 HAVE_ARAVIS := $(shell pkg-config --exists aravis-0.8 2>/dev/null && echo 1)
 

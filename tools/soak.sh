@@ -132,11 +132,16 @@ sample_run() {
 	if [ -z "$run_rss0" ] && [ "$done_now" -gt "$run_start_cycles" ]; then
 		run_rss0=$(rss_kb "$d_pid"); run_fd0=$(nfds "$d_pid")
 	fi
+	# the run's resident memory after each cycle, to tell growth that levels off from a leak
+	if [ "$done_now" != "${rss_logged_at:-}" ] && [ "$done_now" -gt "$run_start_cycles" ]; then
+		echo "$((done_now - run_start_cycles)) $(rss_kb "$d_pid")" >>"$work/rss_run$runs.log"
+		rss_logged_at=$done_now
+	fi
 }
 end_run() { # before a kill or at the end: keep the longest run's start and end figures
 	local n=$(( $(jcount cycle_end) - run_start_cycles ))
 	if [ -n "$run_rss0" ] && [ "$n" -gt "$best_cycles" ]; then
-		best_cycles=$n; rss0=$run_rss0; fd0=$run_fd0; rss1=$(rss_kb "$d_pid"); fd1=$(nfds "$d_pid")
+		best_cycles=$n; best_run=$runs; rss0=$run_rss0; fd0=$run_fd0; rss1=$(rss_kb "$d_pid"); fd1=$(nfds "$d_pid")
 	fi
 }
 # A fault is recovered from when the daemon finishes a cycle after it (cycle_end passes $1, the count when
@@ -353,6 +358,18 @@ if [ "$best_cycles" -ge 0 ]; then
 	echo "bench: soak_daemon_rss_end ${rss1:-0} kB"
 	echo "bench: soak_daemon_fds_start ${fd0:-0} fds"
 	echo "bench: soak_daemon_fds_end ${fd1:-0} fds"
+	# resident memory through the longest run: at a quarter, half, three quarters of it; growth in each half
+	if [ -s "$work/rss_run$best_run.log" ]; then
+		awk -v n="$best_cycles" '
+			{ c[NR] = $1; r[NR] = $2 } END {
+				if (NR < 4) exit
+				for (q = 1; q <= 3; q++) { k = int(NR * q / 4); if (k < 1) k = 1
+					printf "bench: soak_daemon_rss_at_%d_of_4 %d kB\n", q, r[k] }
+				h = int(NR / 2)
+				printf "bench: soak_daemon_rss_growth_first_half %d kB\n", r[h] - r[1]
+				printf "bench: soak_daemon_rss_growth_second_half %d kB\n", r[NR] - r[h]
+			}' "$work/rss_run$best_run.log"
+	fi
 fi
 [ "$check_rc" = 0 ] || { echo "soak: FAILED (a must-be-zero figure is not zero, or nothing was placed)"; tail -n 30 "$work/daemon.log"; exit 1; }
 echo "soak: ok"
