@@ -47,7 +47,7 @@ typedef struct cl_match_params {
 	                               sweep); 12 */
 	int keep_hypotheses;        /* hypotheses refined by full ICP per model and seed; 3 */
 	int icp_iterations;         /* coarse ICP iterations per kept hypothesis; 10 (the fine stage adds 9) */
-	int refine_max_points;      /* full-resolution points used by the final ICP, at most; 4000 */
+	int refine_max_points;      /* full-resolution points the final ICP uses away from the model's edges (near them: all); 1000 */
 	double inlier_mm;           /* a point within this of the model surface is an inlier; 0.5 */
 	double max_rms_mm;          /* reject a fit whose inlier RMS is larger; 0.2 */
 	double min_coverage;        /* reject a fit covering less of the model's visible footprint; 0.3 */

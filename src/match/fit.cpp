@@ -619,14 +619,18 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 	}
 }
 
-/* Full-resolution points near a pose: raw points of kept voxels whose centroid lies within 3 mm of the model. */
+/* Full-resolution points near a pose: raw points of kept voxels whose centroid lies within 3 mm of the model.
+ * Voxels near the model's sharp edges keep all their points (the outline is what fixes a part seen from above
+ * in x, y and yaw: thinning it would widen the gaps the outline term reads); the others are thinned to about
+ * max_n points. */
 std::vector<float> near_points(const Model &m, const Scene &s, const Pose &T, size_t max_n)
 {
 	Pose Ti = T.inverse();
 	Vec3 cq = T * m.centroid;
 	double r2 = (m.radius + 3) * (m.radius + 3);
 	std::vector<int32_t> vs;
-	size_t total = 0;
+	std::vector<char> at_edge;
+	size_t inner = 0, edge = 0;
 	size_t nv = s.vcluster.size();
 	for (size_t v = 0; v < nv; v++) {
 		if (s.vcluster[v] < 0)
@@ -639,17 +643,22 @@ std::vector<float> near_points(const Model &m, const Scene &s, const Pose &T, si
 		Corr c;
 		if (!corr(m, (float)q[0], (float)q[1], (float)q[2], &c) || c.dist > 3.0f)
 			continue;
+		int32_t si = m.grid.lookup((float)q[0], (float)q[1], (float)q[2]);
+		bool e = si >= 0 && !m.near_edge.empty() && m.near_edge[si];
 		vs.push_back((int32_t)v);
-		total += s.vstart[v + 1] - s.vstart[v];
+		at_edge.push_back(e);
+		(e ? edge : inner) += s.vstart[v + 1] - s.vstart[v];
 	}
-	size_t step = std::max<size_t>(1, (total + max_n - 1) / std::max<size_t>(1, max_n));
+	size_t step = std::max<size_t>(1, (inner + max_n - 1) / std::max<size_t>(1, max_n));
 	std::vector<float> out;
-	out.reserve(3 * (total / step + 1));
+	out.reserve(3 * (inner / step + edge + 1));
 	size_t k = 0;
-	for (int32_t v : vs)
-		for (uint32_t i = s.vstart[v]; i < s.vstart[v + 1]; i++, k++)
-			if (k % step == 0)
+	for (size_t j = 0; j < vs.size(); j++) {
+		int32_t v = vs[j];
+		for (uint32_t i = s.vstart[v]; i < s.vstart[v + 1]; i++)
+			if (at_edge[j] || k++ % step == 0)
 				out.insert(out.end(), &s.raw[3 * (size_t)i], &s.raw[3 * (size_t)i] + 3);
+	}
 	return out;
 }
 

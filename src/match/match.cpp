@@ -32,7 +32,7 @@ void cl_match_params_default(cl_match_params *p)
 	p->yaw_steps = 12;
 	p->keep_hypotheses = 3;
 	p->icp_iterations = 10;
-	p->refine_max_points = 4000;
+	p->refine_max_points = 1000;
 	p->inlier_mm = 0.5;
 	p->max_rms_mm = 0.2;
 	p->min_coverage = 0.3;
