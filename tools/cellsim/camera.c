@@ -41,9 +41,14 @@ static struct {
 	ArvFakeCamera *fake;
 	cl_renderer *renderer;
 	int scene_version;
+	/* the last laser-off frame: the scene is still while the laser is off, so it is rendered once a scene and
+	 * copied after that (its sensor noise frozen); a frame's rendering would otherwise take a third of a core
+	 * at 100 fps from the daemon it simulates a camera for */
+	uint8_t *dark;
+	int dark_version;
 	double packet_loss;
 	pthread_mutex_t lock; /* start/stop from the control and Modbus threads */
-} cam = { .scene_version = -1, .lock = PTHREAD_MUTEX_INITIALIZER };
+} cam = { .scene_version = -1, .dark_version = -1, .lock = PTHREAD_MUTEX_INITIALIZER };
 
 static double clock_s(clockid_t id)
 {
@@ -106,7 +111,20 @@ static void fill(ArvBuffer *buffer, void *data, guint32 exposure_us, guint32 gai
 	cl_tf T_P_L = cl_render_laser_pose(&s->geo.T_W_P, &T_W_T, &s->geo.T_T_L);
 	pthread_mutex_unlock(&s->lock);
 	uint64_t n = atomic_load(&s->frames);
-	cl_renderer_render(cam.renderer, laser ? &T_P_L : NULL, n, img, (size_t)w, NULL);
+	size_t bytes = (size_t)w * (size_t)h;
+	if (!laser && cam.dark && cam.dark_version == cam.scene_version) {
+		memcpy(img, cam.dark, bytes);
+	} else {
+		cl_renderer_render(cam.renderer, laser ? &T_P_L : NULL, n, img, (size_t)w, NULL);
+		if (!laser) {
+			if (!cam.dark)
+				cam.dark = malloc(bytes);
+			if (cam.dark) {
+				memcpy(cam.dark, img, bytes);
+				cam.dark_version = cam.scene_version;
+			}
+		}
+	}
 	if (laser)
 		atomic_fetch_add(&s->frames_laser, 1);
 	double ms = (clock_s(CLOCK_MONOTONIC) - t_start) * 1e3;
@@ -192,4 +210,7 @@ void camera_shutdown(void)
 {
 	cl_renderer_destroy(cam.renderer);
 	cam.renderer = NULL;
+	free(cam.dark);
+	cam.dark = NULL;
+	cam.dark_version = -1;
 }
