@@ -24,6 +24,7 @@
 #include <sys/stat.h>
 #include <sys/un.h>
 #include <time.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 struct cell {
@@ -445,6 +446,29 @@ static void notify_socket_gets_ready_and_watchdog(void **state)
 	assert_true(watchdogs >= 3);
 }
 
+/* The real-cell template that `make install` puts at /etc/clampless/clampless.conf: it names its missing camera
+ * calibration (a fresh install, before `clamplessctl calib`), and passes --check once there is one. */
+static void installed_template_checks(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	static struct cell c;
+	cell_init(&c, "template");
+	struct test_proc p;
+	int status = 0;
+	const char *bare[] = { "--config", "config/clampless.conf", "--check", NULL };
+	assert_int_equal(test_proc_start(&p, c.dir, "clamplessd", bare), 0);
+	assert_int_equal(test_proc_wait_exit(&p, 30000, &status), 0);
+	assert_true(WIFEXITED(status) && WEXITSTATUS(status) != 0);
+	assert_true(test_count_lines(p.err_path, "config/camera.yml: cannot open") >= 1);
+	const char *calibrated[] = { "--config", "config/clampless.conf", "-o", "cell.camera_calibration=\"camera_sim.yml\"",
+				     "--check", NULL };
+	assert_int_equal(test_proc_start(&p, c.dir, "clamplessd", calibrated), 0);
+	assert_int_equal(test_proc_wait_exit(&p, 30000, &status), 0);
+	assert_true(WIFEXITED(status) && WEXITSTATUS(status) == 0);
+	assert_true(test_count_lines(p.out_path, "are fine") + test_count_lines(p.err_path, "are fine") >= 1);
+}
+
 int main(void)
 {
 	const struct CMUnitTest tests[] = {
@@ -455,6 +479,10 @@ int main(void)
 		cmocka_unit_test_teardown(killed_and_restarted_continues_from_journal, teardown),
 		cmocka_unit_test_teardown(bad_recipe_on_sighup_is_rejected, teardown),
 		cmocka_unit_test_teardown(notify_socket_gets_ready_and_watchdog, teardown),
+		cmocka_unit_test(installed_template_checks),
 	};
+	/* CL_TEST_FILTER=name runs one test (while debugging) */
+	if (getenv("CL_TEST_FILTER"))
+		cmocka_set_test_filter(getenv("CL_TEST_FILTER"));
 	return cmocka_run_group_tests(tests, group_setup, NULL);
 }
