@@ -161,36 +161,9 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 	return used;
 }
 
-double soft_score(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau)
+double soft_score(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau, bool exact)
 {
-	Pose Ti = T.inverse();
-	float R[9], t[3];
-	for (int r = 0; r < 3; r++) {
-		for (int c = 0; c < 3; c++)
-			R[3 * r + c] = (float)Ti.R(r, c);
-		t[r] = (float)Ti.t[r];
-	}
-	const float inv2 = (float)(1.0 / (tau * tau));
-	double s = 0;
-	if (step < 1)
-		step = 1;
-	for (size_t i = 0; i < n; i += step) {
-		const float *p = &pts[3 * i];
-		Corr c;
-		if (!corr(m, R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + t[0], R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1],
-			  R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + t[2], &c))
-			continue;
-		float u = 1 - c.dist * c.dist * inv2;
-		if (u > 0)
-			s += u;
-	}
-	return s;
-}
-
-double soft_score_exact(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau)
-{
-	if (m.stri.empty())
-		return soft_score(m, pts, n, step, T, tau);
+	exact = exact && !m.stri.empty(); /* a cloud model has no mesh: its grid is as exact as it gets */
 	Pose Ti = T.inverse();
 	float R[9], t[3];
 	for (int r = 0; r < 3; r++) {
@@ -205,11 +178,19 @@ double soft_score_exact(const Model &m, const float *pts, size_t n, size_t step,
 	for (size_t i = 0; i < n; i += step) {
 		const float *p = &pts[3 * i];
 		float q[3] = { R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + t[0], R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1],
-			       R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + t[2] },
-		      c[3], nm[3], d;
-		if (!closest_on_mesh(m, q, c, nm, &d))
-			continue;
-		float u = 1 - d * d * inv2;
+			       R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + t[2] };
+		float dist;
+		if (exact) {
+			float c[3], nm[3];
+			if (!closest_on_mesh(m, q, c, nm, &dist))
+				continue;
+		} else {
+			Corr c;
+			if (!corr(m, q[0], q[1], q[2], &c))
+				continue;
+			dist = c.dist;
+		}
+		float u = 1 - dist * dist * inv2;
 		if (u > 0)
 			s += u;
 	}
@@ -945,7 +926,7 @@ void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, int face,
 		for (int k = 0; k < 24; k++) {
 			Pose X = turned(f.T, 15.0 * k);
 			icp(m, f.pts.data(), n, coarse, X, 3, 1.5, 0.6, true, 0);
-			turn.push_back({ -soft_score_exact(m, f.pts.data(), n, coarse, X, p.inlier_mm), k });
+			turn.push_back({ -soft_score(m, f.pts.data(), n, coarse, X, p.inlier_mm, true), k });
 		}
 		std::sort(turn.begin(), turn.end());
 		Pose best_T = f.T;
@@ -954,7 +935,7 @@ void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, int face,
 			for (int k = -1; k <= 1; k++) {
 				Pose X = turned(f.T, 15.0 * turn[t].second + 5.0 * k);
 				icp(m, f.pts.data(), n, step, X, 5, 1.5, std::max(0.3, p.inlier_mm), true, 0);
-				double sc = soft_score_exact(m, f.pts.data(), n, step, X, p.inlier_mm);
+				double sc = soft_score(m, f.pts.data(), n, step, X, p.inlier_mm, true);
 				if (sc > best_s) {
 					best_s = sc;
 					best_T = X;

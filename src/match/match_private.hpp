@@ -239,8 +239,10 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 /* The final ICP, both ways (fit.cpp). */
 void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, bool planar);
 
-/* Soft inlier score: sum over points of max(0, 1 - (d / tau)^2). */
-double soft_score(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau);
+/* Soft inlier score: sum over points of max(0, 1 - (d / tau)^2); d from the closest-sample grid, or with exact
+ * the exact distance to a mesh model's surface (the grid's lateral slack blurs an outline by a millimetre). */
+double soft_score(const Model &m, const float *pts, size_t n, size_t step, const Pose &T, double tau,
+		  bool exact = false);
 
 /* The checks of a pose against the scene's height map. */
 struct ViewCheck {
