@@ -875,7 +875,7 @@ void polish(const Matcher &mt, int mi, const Scene &s, bool planar, const Found 
 	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 	drop_owned(mt, found, f.pts);
 	n = f.pts.size() / 3;
-	icp_both_ways(m, f.pts, f.T, 8, std::max(0.3, p.inlier_mm), planar);
+	icp_both_ways(m, f.pts, f.T, 5, std::max(0.3, p.inlier_mm), planar);
 	Pose Ti = f.T.inverse();
 	double ss = 0;
 	int in = 0;
