@@ -97,7 +97,8 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud)
 	std::vector<int32_t> pv(n, -2); /* voxel of each point; -1 pallet, -2 invalid */
 	std::vector<uint32_t> cnt;
 	std::vector<double> sum;
-	s.hash.reserve(std::min<size_t>(n, 1u << 22));
+	/* a surface voxel holds ~16 points of a typical scan and the pallet none: grown below when short */
+	s.hash.reserve(std::min<size_t>(n / 16 + 1024, 1u << 22));
 	const double lim = (1 << 20) - 2;
 	auto toq = [&](size_t i, float q[3]) {
 		const float *p = &cloud->xyz[3 * i];
