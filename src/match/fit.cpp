@@ -500,6 +500,10 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 		double sc = soft_score(m, sub.data(), ns, 1, X, tau);
 		if (planar)
 			sc *= quick_view(m.faces[face], s, X);
+		/* the resting-face prior already here: of two near-identical poses the distinct-pose filter below
+		 * keeps one, and a free one (a pin rolled about its axis) must not displace the resting one */
+		if (!planar)
+			sc *= 0.97;
 		c.push_back({ mi, X, sc, planar, face });
 	};
 	for (size_t fi = 0; fi < m.faces.size(); fi++) {

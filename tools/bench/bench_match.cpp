@@ -6,7 +6,8 @@
 //
 // Scoring (as bench_match_pcl): a detection is a true positive when its model is the truth's, its origin is within
 // 10 mm of the truth's and its rotation within 10 deg of one of the truth's symmetric equivalents (docs/models.md);
-// anything else is a false positive. Errors are over true positives (cl_match_pose_error: modulo symmetry).
+// anything else is a false positive. Errors are over true positives (cl_match_pose_error: modulo symmetry), and
+// apart over the "pickable" ones, not flagged ambiguous (the daemon never picks an ambiguous fit).
 // Times: wall time of cl_match_run on 2 threads, and the process CPU time it used.
 //
 // usage: bench_match [SCENES_DIR] [--models DIR] [--max-scenes N] [--no-sweep]
@@ -52,6 +53,7 @@ struct Scene {
 
 struct Summary {
 	std::vector<double> time_ms, cpu_ms, time8_ms, terr, rerr, rms;
+	std::vector<double> terr_pick, rerr_pick; /* of detections not flagged ambiguous: the ones a cell would pick */
 	int truth = 0, tp = 0, fp = 0, half = 0, half_tp = 0, unknown = 0, ambiguous = 0;
 };
 
@@ -188,6 +190,10 @@ bool run_all(cl_match *m, const std::vector<Scene> &scenes, Summary &s, bool ver
 				       d.confidence, d.ambiguous ? " ambiguous" : "");
 			s.terr.push_back(bt);
 			s.rerr.push_back(ba * 180 / M_PI);
+			if (!d.ambiguous) {
+				s.terr_pick.push_back(bt);
+				s.rerr_pick.push_back(ba * 180 / M_PI);
+			}
 			s.rms.push_back(d.rms_mm);
 		}
 		for (size_t j = 0; j < sc.parts.size(); j++) {
@@ -225,6 +231,11 @@ void print_summary(const char *prefix, const Summary &s)
 	printf("bench: %s.rot_err_p95 %.4f deg\n", prefix, quantile(s.rerr, 0.95));
 	printf("bench: %s.rot_err_max %.4f deg\n", prefix, quantile(s.rerr, 1.0));
 	printf("bench: %s.rms_median %.4f mm\n", prefix, quantile(s.rms, 0.5));
+	printf("bench: %s.pickable_detections %zu count\n", prefix, s.terr_pick.size());
+	printf("bench: %s.pickable_trans_err_median %.4f mm\n", prefix, quantile(s.terr_pick, 0.5));
+	printf("bench: %s.pickable_trans_err_p95 %.4f mm\n", prefix, quantile(s.terr_pick, 0.95));
+	printf("bench: %s.pickable_rot_err_median %.4f deg\n", prefix, quantile(s.rerr_pick, 0.5));
+	printf("bench: %s.pickable_rot_err_p95 %.4f deg\n", prefix, quantile(s.rerr_pick, 0.95));
 	printf("bench: %s.recall %.1f %%\n", prefix, s.truth ? 100.0 * s.tp / s.truth : 0.0);
 	printf("bench: %s.recall_half_visible %.1f %%\n", prefix, s.half ? 100.0 * s.half_tp / s.half : 0.0);
 	printf("bench: %s.false_positives %d count\n", prefix, s.fp);
