@@ -304,14 +304,16 @@ int main(int argc, char **argv)
 		rc = load_camera_model(d);
 	if (rc == 0)
 		rc = daemon_load_recipe(d, &d->recipe, &d->matcher, &d->meshes);
-	if (rc < 0) {
-		cl_err("%s", cl_err_msg());
-		return 1;
-	}
-	if (check_only) {
-		printf("%s: configuration, camera model, recipe %s and %d models are fine\n", d->config_path, d->recipe->name,
-		       d->recipe->n_models);
-		return 0;
+	if (rc < 0 || check_only) {
+		if (rc < 0)
+			cl_err("%s", cl_err_msg());
+		else
+			printf("%s: configuration, camera model, recipe %s and %d models are fine\n", d->config_path,
+			       d->recipe->name, d->recipe->n_models);
+		daemon_free_models(d->recipe, d->matcher, d->meshes);
+		cl_config_destroy(d->cfg);
+		free(d);
+		return rc < 0 ? 1 : 0;
 	}
 	bool want_lock = false;
 	cl_config_bool(d->cfg, "daemon.mlockall", false, &want_lock);
