@@ -15,6 +15,52 @@ namespace clm {
 typedef Eigen::Matrix<double, 6, 6> Mat6;
 typedef Eigen::Matrix<double, 6, 1> Vec6;
 
+/* One step of a point-to-plane ICP from its normal equations (H: the upper triangle of J^T W J, row by row;
+ * g = J^T W r; the unknowns a rotation omega about c and a translation v). planar: yaw about z and x, y only,
+ * so the part keeps resting on its face. Applies the step to T (T_Q_M). 1 when the step is below 0.1 um and
+ * 1e-6 rad (converged), -1 when the system gave no finite step, else 0. */
+static int gauss_newton_step(const double H[21], const double g[6], bool planar, const Vec3 &c, Pose &T)
+{
+	Mat6 A;
+	int k = 0;
+	for (int a = 0; a < 6; a++)
+		for (int b = a; b < 6; b++) {
+			A(a, b) = H[k];
+			A(b, a) = H[k];
+			k++;
+		}
+	Vec6 gv;
+	for (int a = 0; a < 6; a++)
+		gv[a] = g[a];
+	Vec6 x = Vec6::Zero();
+	if (planar) {
+		const int id[3] = { 2, 3, 4 };
+		Mat3 A3;
+		Vec3 g3;
+		for (int a = 0; a < 3; a++) {
+			g3[a] = gv[id[a]];
+			for (int b = 0; b < 3; b++)
+				A3(a, b) = A(id[a], id[b]);
+		}
+		A3.diagonal().array() += 1e-6 * A3.trace() / 3 + 1e-12;
+		Vec3 x3 = A3.ldlt().solve(g3);
+		for (int a = 0; a < 3; a++)
+			x[id[a]] = x3[a];
+	} else {
+		A.diagonal().array() += 1e-6 * A.trace() / 6 + 1e-12;
+		x = A.ldlt().solve(gv);
+	}
+	if (!x.allFinite())
+		return -1;
+	/* minimising sum w (r - J x)^2 gives J^T J x = J^T r */
+	Vec3 w = x.head<3>(), v = x.tail<3>();
+	double ang = w.norm();
+	Mat3 Rd = ang > 1e-12 ? Mat3(Eigen::AngleAxisd(ang, w / ang)) : Mat3::Identity();
+	T.R = Rd * T.R;
+	T.t = Rd * (T.t - c) + c + v;
+	return ang < 1e-6 && v.norm() < 1e-4 ? 1 : 0;
+}
+
 int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
 	bool planar, double alpha)
 {
@@ -116,45 +162,7 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 		}
 		if (used < 6)
 			break;
-		Mat6 A;
-		int k = 0;
-		for (int a = 0; a < 6; a++)
-			for (int b = a; b < 6; b++) {
-				A(a, b) = H[k];
-				A(b, a) = H[k];
-				k++;
-			}
-		Vec6 gv;
-		for (int a = 0; a < 6; a++)
-			gv[a] = g[a];
-		Vec6 x = Vec6::Zero();
-		if (planar) {
-			/* yaw about z and x, y only: the part keeps resting on its face */
-			const int id[3] = { 2, 3, 4 };
-			Mat3 A3;
-			Vec3 g3;
-			for (int a = 0; a < 3; a++) {
-				g3[a] = gv[id[a]];
-				for (int b = 0; b < 3; b++)
-					A3(a, b) = A(id[a], id[b]);
-			}
-			A3.diagonal().array() += 1e-6 * A3.trace() / 3 + 1e-12;
-			Vec3 x3 = A3.ldlt().solve(g3);
-			for (int a = 0; a < 3; a++)
-				x[id[a]] = x3[a];
-		} else {
-			A.diagonal().array() += 1e-6 * A.trace() / 6 + 1e-12;
-			x = A.ldlt().solve(gv);
-		}
-		if (!x.allFinite())
-			break;
-		/* minimising sum w (r - J x)^2 gives J^T J x = J^T r */
-		Vec3 w = x.head<3>(), v = x.tail<3>();
-		double ang = w.norm();
-		Mat3 Rd = ang > 1e-12 ? Mat3(Eigen::AngleAxisd(ang, w / ang)) : Mat3::Identity();
-		T.R = Rd * T.R;
-		T.t = Rd * (T.t - c) + c + v;
-		if (ang < 1e-6 && v.norm() < 1e-4) /* 0.1 um: far below the noise */
+		if (gauss_newton_step(H, g, planar, c, T) != 0)
 			break;
 	}
 	T.R = orthonormalize(T.R);
@@ -788,43 +796,7 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 		}
 		if (used < 6)
 			break;
-		Mat6 A;
-		int k = 0;
-		for (int a2 = 0; a2 < 6; a2++)
-			for (int b = a2; b < 6; b++) {
-				A(a2, b) = H[k];
-				A(b, a2) = H[k];
-				k++;
-			}
-		Vec6 gv;
-		for (int a2 = 0; a2 < 6; a2++)
-			gv[a2] = g[a2];
-		Vec6 x = Vec6::Zero();
-		if (planar) {
-			const int id[3] = { 2, 3, 4 };
-			Mat3 A3;
-			Vec3 g3;
-			for (int a2 = 0; a2 < 3; a2++) {
-				g3[a2] = gv[id[a2]];
-				for (int b = 0; b < 3; b++)
-					A3(a2, b) = A(id[a2], id[b]);
-			}
-			A3.diagonal().array() += 1e-6 * A3.trace() / 3 + 1e-12;
-			Vec3 x3 = A3.ldlt().solve(g3);
-			for (int a2 = 0; a2 < 3; a2++)
-				x[id[a2]] = x3[a2];
-		} else {
-			A.diagonal().array() += 1e-6 * A.trace() / 6 + 1e-12;
-			x = A.ldlt().solve(gv);
-		}
-		if (!x.allFinite())
-			break;
-		Vec3 w = x.head<3>(), v = x.tail<3>();
-		double ang = w.norm();
-		Mat3 Rd = ang > 1e-12 ? Mat3(Eigen::AngleAxisd(ang, w / ang)) : Mat3::Identity();
-		T.R = Rd * T.R;
-		T.t = Rd * (T.t - c) + c + v;
-		if (ang < 1e-6 && v.norm() < 1e-4)
+		if (gauss_newton_step(H, g, planar, c, T) != 0)
 			break;
 	}
 	T.R = orthonormalize(T.R);
