@@ -17,6 +17,10 @@ void cl_triangulate_params_default(cl_triangulate_params *p)
 {
 	memset(p, 0, sizeof *p);
 	p->min_angle_deg = 10.0;
+	/* Contrast alone never brings a found stripe below 63 (it is at least min_contrast, a quarter of full
+	 * credit); below 16 the stripe is lopsided, one flank cut off (grazing light on a pin's side, an edge
+	 * half in shadow), and its centre is pulled aside: the cell's sweep test saw such points 0.6-2.3 mm off. */
+	p->min_quality = 16;
 	for (int i = 0; i < 3; i++) {
 		p->ws_min[i] = -INFINITY;
 		p->ws_max[i] = INFINITY;

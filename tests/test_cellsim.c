@@ -893,6 +893,22 @@ static double surface_distance(const cl_bvh *bvh, const double X[3], const doubl
  * poses polled over Modbus meanwhile (interpolated at the frame's timestamp), triangulated, and each point
  * compared with the true surfaces (exact point-to-triangle distance). This checks that a frame shows the laser where the robot
  * was at that frame's time: 1 ms of error would be 0.1 mm at the sweep's 100 mm/s. */
+/* The speed (along x) from poll a to poll b. */
+static double speed_x(const struct poll *a, const struct poll *b)
+{
+	return (b->pose.t[0] - a->pose.t[0]) / (double)(b->t_ns - a->t_ns);
+}
+
+/* Whether the flange moved at one speed from poll i - 1 to poll i + 2, so that a line from poll i to i + 1
+ * is where it was in between. */
+static int steady_between(const struct poll *p, int n, int i)
+{
+	if (i < 1 || i + 2 >= n)
+		return 0;
+	double v = speed_x(&p[i], &p[i + 1]), before = speed_x(&p[i - 1], &p[i]), after = speed_x(&p[i + 1], &p[i + 2]);
+	return v != 0 && fabs(before - v) < 0.05 * fabs(v) && fabs(after - v) < 0.05 * fabs(v);
+}
+
 static void sweep_scan_onto_true_surfaces(void **state)
 {
 	(void)state;
@@ -962,14 +978,18 @@ static void sweep_scan_onto_true_surfaces(void **state)
 	cl_triangulate_params_default(&tp);
 	cl_profile3d *p3 = malloc(cl_profile3d_size(1200));
 	p3->capacity = 1200;
-	int used = 0, total = 0, within = 0, on_parts = 0;
-	double se = 0, mx = 0;
+	int used = 0, total = 0, within = 0, on_parts = 0, unsteady = 0;
+	double se = 0, mx = 0, worst_frame = 0;
 	for (int i = 0; i < nf; i++) {
 		int k = 1;
 		while (k < np && polls[k].t_ns < profs[i].t_ns)
 			k++;
 		if (k >= np || polls[k - 1].t_ns > profs[i].t_ns)
 			continue; /* outside the polled span */
+		if (!steady_between(polls, np, k - 1)) {
+			unsteady++; /* across a start or stop the line between two polls cuts the corner */
+			continue;
+		}
 		double u = (double)(profs[i].t_ns - polls[k - 1].t_ns) / (double)(polls[k].t_ns - polls[k - 1].t_ns);
 		cl_tf T_W_T = polls[k - 1].pose;
 		for (int c = 0; c < 3; c++)
@@ -992,7 +1012,7 @@ static void sweep_scan_onto_true_surfaces(void **state)
 			double e = surface_distance(bvh, X, d);
 			total++;
 			within += e <= 0.1;
-			if (e > 1 && getenv("CELLSIM_TEST_VERBOSE")) {
+			if (e > 0.25 && getenv("CELLSIM_TEST_VERBOSE")) {
 				const cl_line_point *lpt = &profs[i].pts[p3->pts[j].col];
 				print_message("  outlier frame %d row %u: u %.2f peak %.1f width %.2f q %u flags %x, %.1f mm off, "
 					      "at %.1f %.1f %.1f\n", i, p3->pts[j].col, lpt->pos, lpt->peak, lpt->width,
@@ -1004,9 +1024,13 @@ static void sweep_scan_onto_true_surfaces(void **state)
 			se += e * e;
 			mx = fmax(mx, e);
 		}
-		if (getenv("CELLSIM_TEST_VERBOSE"))
-			print_message("frame %d at %.1f ms, x %.2f: mean error %.3f mm over %d points\n", i,
-				      (profs[i].t_ns - t_start) * 1e-6, T_W_T.t[0], fn ? fe / fn : 0, fn);
+		if (fn > 100)
+			worst_frame = fmax(worst_frame, fe / fn);
+		if (getenv("CELLSIM_TEST_VERBOSE") && fn && fe / fn > 0.02)
+			print_message("frame %d at %.1f ms, x %.2f: mean error %.3f mm over %d points; polls %.1f / %.1f ms, "
+				      "x %.2f / %.2f\n", i, (profs[i].t_ns - t_start) * 1e-6, T_W_T.t[0], fn ? fe / fn : 0, fn,
+				      (polls[k - 1].t_ns - t_start) * 1e-6, (polls[k].t_ns - t_start) * 1e-6,
+				      polls[k - 1].pose.t[0], polls[k].pose.t[0]);
 	}
 	if (getenv("CELLSIM_TEST_VERBOSE")) {
 		char cmd[256];
@@ -1014,15 +1038,19 @@ static void sweep_scan_onto_true_surfaces(void **state)
 		if (system(cmd) != 0)
 			print_message("could not keep the truth\n");
 	}
-	print_message("scan: %d frames (%d with a pose), %d polls, %d points (%d on parts): %.2f%% within 0.1 mm, "
-		      "rms %.4f mm, max %.3f mm\n", nf, used, np, total, on_parts, 100.0 * within / (total ? total : 1),
-		      sqrt(se / (total ? total : 1)), mx);
+	print_message("scan: %d frames (%d with a pose, %d at a start or stop), %d polls, %d points (%d on parts): %.2f%% within 0.1 mm, "
+		      "rms %.4f mm, max %.3f mm, worst frame mean %.4f mm\n",
+		      nf, used, unsteady, np, total, on_parts, 100.0 * within / (total ? total : 1), sqrt(se / (total ? total : 1)),
+		      mx, worst_frame);
 	assert_true(used >= 40);
 	assert_true(total > 30000);
 	assert_true(on_parts > 1000);
 	/* noise on (the default render), timing through the polls (+-0.2 ms, 0.02 mm) */
 	assert_true(within >= 0.99 * total);
 	assert_true(sqrt(se / total) < 0.05);
+	/* a frame stamped 0.3 ms off would sit 0.03 mm off on average */
+	assert_true(worst_frame < 0.03);
+	/* the triangulator drops lopsided stripes by default (triangulate.min_quality 16); the rest are close */
 	assert_true(mx < 0.5);
 	for (int i = 0; i < nf; i++)
 		cl_profile_finish(&profs[i]);

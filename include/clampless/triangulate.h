@@ -72,7 +72,7 @@ typedef struct cl_triangulate_params {
 	double min_angle_deg; /* rays meeting the laser plane at less than this are dropped (grazing); default 10 */
 	double ws_min[3];     /* workspace box in P, mm; default: unbounded */
 	double ws_max[3];
-	uint8_t min_quality;  /* line points below this quality are dropped; default 0 */
+	uint8_t min_quality;  /* line points below this quality are dropped; default 16 (lopsided) */
 	/* Optional: the camera's precomputed undistortion (camera_model.h), 3x faster than Newton per point and
 	 * within 1e-4 px of it. It must have been built from the same intrinsics (checked: -CL_EINVAL). Not owned.
 	 * NULL (the default): Newton per point. */
