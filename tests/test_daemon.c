@@ -295,6 +295,35 @@ static void full_cycle_places_within_tolerance(void **state)
 	json_decref(r);
 }
 
+/* The first pick slips and shoves the plate 5 mm (cellsim's nudge): the scan is stale, so the daemon looks again
+ * and picks the plate where it lies now; nothing is skipped. */
+static void missed_pick_rescans_and_picks_where_it_lies(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
+	cell_init(&c, "nudge");
+	start_sim(&c, 11, "nudge");
+	start_daemon(&c, 1, NULL);
+	assert_int_equal(daemon_wait(&c, 120000), 0);
+	json_t *r = stop_sim_report(&c);
+	int picked_ok = 0, placed_ok = 0;
+	int picks = journal_count(&c, "picked", &picked_ok);
+	journal_count(&c, "placed", &placed_ok);
+	json_t *sum = json_object_get(r, "summary");
+	fprintf(stderr, "nudged pick: %d picks (%d ok), %d scans, %d placed, place error max %.3f mm\n", picks, picked_ok,
+		journal_count(&c, "scan", NULL), placed_ok, json_number_value(json_object_get(sum, "place_err_mm_max")));
+	assert_int_equal(picks - picked_ok, 1);
+	assert_int_equal(journal_count(&c, "scan", NULL), 2);
+	assert_true(test_count_lines(c.daemon.err_path, "missed pick: rescanning") == 1);
+	assert_int_equal(journal_count(&c, "skipped", NULL), 0);
+	assert_int_equal((int)json_integer_value(json_object_get(sum, "placed")), 3);
+	assert_int_equal(placed_ok, 3);
+	assert_true(json_number_value(json_object_get(sum, "place_err_mm_max")) < 1.0);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
 static void modbus_dropped_mid_cycle_resumes(void **state)
 {
 	(void)state;
@@ -473,6 +502,7 @@ int main(void)
 {
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test_teardown(full_cycle_places_within_tolerance, teardown),
+		cmocka_unit_test_teardown(missed_pick_rescans_and_picks_where_it_lies, teardown),
 		cmocka_unit_test_teardown(modbus_dropped_mid_cycle_resumes, teardown),
 		cmocka_unit_test_teardown(camera_stopped_mid_sweep_rescans, teardown),
 		cmocka_unit_test_teardown(vacuum_lost_in_transfer_alarms, teardown),

@@ -373,7 +373,16 @@ static void move_done(struct daemon *d)
 		set_state(d, ST_NEXT_STEP);
 		break;
 	case MOVE_BACK_UP:
-		set_state(d, ST_NEXT_STEP);
+		/* The first miss of a step makes the picture stale: the cup may have nudged the part, or the fit was
+		 * off on that scan. A fresh look before trying other parts; a second miss goes to the next candidate. */
+		if (!d->step_missed[d->step]) {
+			d->step_missed[d->step] = 1;
+			cl_warn("cycle %llu: step %d: missed pick: rescanning the pallet", (unsigned long long)d->cycle, d->step);
+			d->rescans = 0;
+			start_scan(d);
+		} else {
+			set_state(d, ST_NEXT_STEP);
+		}
 		break;
 	}
 }
@@ -558,6 +567,7 @@ void cycle_tick(struct daemon *d)
 		snprintf(d->pallet, sizeof d->pallet, "pallet-%llu", (unsigned long long)d->cycle);
 		memset(d->step_done, 0, sizeof d->step_done);
 		memset(d->step_placed, 0, sizeof d->step_placed);
+		memset(d->step_missed, 0, sizeof d->step_missed);
 		memset(&d->times, 0, sizeof d->times);
 		d->times.t_begin = now;
 		d->times.extract_ms = (double)atomic_load(&d->acq.c.extract_ns) / 1e6; /* the counter's value now */

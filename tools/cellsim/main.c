@@ -138,9 +138,10 @@ int main(int argc, char **argv)
 		bool *f = !strcmp(faults[i], "stall") ? &s.faults.stall
 			: !strcmp(faults[i], "vacuum_loss") ? &s.faults.vacuum_loss
 			: !strcmp(faults[i], "camera_stop_mid_sweep") ? &s.faults.camera_stop_mid_sweep
-			: !strcmp(faults[i], "estop") ? &s.faults.estop : NULL;
+			: !strcmp(faults[i], "estop") ? &s.faults.estop
+			: !strcmp(faults[i], "nudge") ? &s.faults.nudge : NULL;
 		if (!f) {
-			cl_errorf(-CL_EINVAL, "--fault: unknown fault '%s' (stall, vacuum_loss, camera_stop_mid_sweep, estop)",
+			cl_errorf(-CL_EINVAL, "--fault: unknown fault '%s' (stall, vacuum_loss, camera_stop_mid_sweep, estop, nudge)",
 				  faults[i]);
 			goto err_sim;
 		}

@@ -43,7 +43,7 @@ static int read_config(struct sim *s, const cl_config *cfg)
 	static const char *const robot_keys[] = { "speed_max_mm_s", "rot_speed_deg_s", "approach_speed_mm_s",
 						  "reach_mm", "home", NULL };
 	static const char *const conv_keys[] = { "leave_s", "transfer_s", NULL };
-	static const char *const fault_keys[] = { "stall", "vacuum_loss", "camera_stop_mid_sweep", "estop", NULL };
+	static const char *const fault_keys[] = { "stall", "vacuum_loss", "camera_stop_mid_sweep", "estop", "nudge", NULL };
 	struct sim_config *c = &s->cfg;
 	int r;
 	if ((r = cl_config_check_keys(cfg, "sim", sim_keys)) < 0 || (r = cl_config_check_keys(cfg, "sim.camera", cam_keys)) < 0 ||
@@ -103,6 +103,7 @@ static int read_config(struct sim *s, const cl_config *cfg)
 		{ "sim.faults.vacuum_loss", &s->faults.vacuum_loss },
 		{ "sim.faults.camera_stop_mid_sweep", &s->faults.camera_stop_mid_sweep },
 		{ "sim.faults.estop", &s->faults.estop },
+		{ "sim.faults.nudge", &s->faults.nudge },
 	};
 	for (size_t i = 0; i < sizeof fk / sizeof fk[0]; i++) {
 		if ((r = cl_config_bool(cfg, fk[i].key, *fk[i].dst, &b)) < 0)
@@ -519,6 +520,23 @@ static void try_pick(struct sim *s, double now)
 		return;
 	}
 	struct sim_part *p = &s->parts[best];
+	if (s->faults.nudge) {
+		/* one shot: the cup lands on the part's edge and shoves it instead of sealing (turned about the
+		 * grasp point, then slid along the pallet's x); the scan the daemon took no longer shows where it is */
+		s->faults.nudge = false;
+		double z[3] = { 0, 0, 1 }, off[3] = { p->T_P_M.t[0] - G.t[0], p->T_P_M.t[1] - G.t[1], p->T_P_M.t[2] - G.t[2] };
+		cl_tf R = cl_tf_from_axis_angle(z, 4 * DEG, NULL), T = cl_tf_mul(&R, &p->T_P_M);
+		cl_tf_apply(&R, off, T.t); /* about the cup: R t + (G - R G) */
+		for (int k = 0; k < 3; k++)
+			T.t[k] += G.t[k];
+		T.t[0] += 5;
+		p->T_P_M = T;
+		if (e)
+			e->kind = EV_PICK_FAILED;
+		cl_warn("cellsim: pick slipped (fault nudge): part %d shoved 5 mm, 4 deg", best);
+		sync_scene(s);
+		return;
+	}
 	cl_tf Gi = cl_tf_inv(&G);
 	p->T_G_M = cl_tf_mul(&Gi, &p->T_P_M);
 	p->where = PART_HELD;
@@ -924,6 +942,9 @@ void sim_control(struct sim *s, const char *line, char *out, size_t n)
 	} else if (!strcmp(cmd, "camera_stop") && (!strcmp(arg, "mid_sweep") || !strcmp(arg, "off"))) {
 		s->faults.camera_stop_mid_sweep = !strcmp(arg, "mid_sweep");
 		snprintf(out, n, "ok camera_stop %s\n", arg);
+	} else if (!strcmp(cmd, "nudge") && onoff(arg, &b) == 0) {
+		s->faults.nudge = b;
+		snprintf(out, n, "ok nudge %s\n", b ? "armed" : "off");
 	} else if (!strcmp(cmd, "estop") && onoff(arg, &b) == 0) {
 		s->faults.estop = b;
 		sim_update(s, now);
@@ -942,7 +963,7 @@ void sim_control(struct sim *s, const char *line, char *out, size_t n)
 			 T.t[2], atomic_load(&s->frames));
 	} else {
 		snprintf(out, n, "error unknown command '%s' (stall on|off, vacuum_loss on|off, camera_stop now|mid_sweep|off, "
-			 "camera_start, packet_loss R, drop_modbus [ms], estop on|off, status)\n", line);
+			 "camera_start, packet_loss R, drop_modbus [ms], estop on|off, nudge on|off, status)\n", line);
 	}
 	pthread_mutex_unlock(&s->lock);
 }

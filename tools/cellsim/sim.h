@@ -58,6 +58,7 @@ struct faults {
 	bool vacuum_loss;       /* the next transfer drops its part half-way (FAULT VACUUM_LOST) */
 	bool camera_stop_mid_sweep; /* the camera stops half-way through the next sweep */
 	bool estop;             /* emergency stop pressed */
+	bool nudge;             /* the next pick slips: the part under the cup slides 5 mm, turns 4 deg, is not picked */
 	double drop_modbus_until; /* sim seconds: connections are closed and refused until then */
 	int drop_modbus_now;    /* pending: close every connection at once */
 };
