@@ -7,6 +7,8 @@ BUILD   ?= build$(if $(SAN),-san)
 PREFIX  ?= /usr/local
 SYSCONFDIR ?= /etc
 UNITDIR ?= /etc/systemd/system
+# The build steps inside check, bench, run, tsan and fuzz compile in parallel, one job a core.
+JOBS    ?= $(shell nproc 2>/dev/null || echo 2)
 
 CC      ?= cc
 CXX     ?= c++
@@ -112,7 +114,7 @@ $(BUILD)/tests/%: $(BUILD)/tests/%.c.o $(TEST_HELPERS) $(LIB)
 
 # Every test binary runs even when one fails; the summary line counts them and the exit status says.
 check: deps
-	@$(MAKE) --no-print-directory all
+	@$(MAKE) --no-print-directory -j$(JOBS) all
 	@pass=0; fail=0; failed=""; \
 	for t in $(TEST_BIN); do \
 	  echo "== $$t"; \
@@ -123,7 +125,7 @@ check: deps
 
 # Benchmarks build apart (build-bench/, -O3 -march=native) so they never mix objects with the test build.
 bench: deps-bench
-	@$(MAKE) --no-print-directory all BUILD=build-bench OPT="-O3 -march=native -g"
+	@$(MAKE) --no-print-directory -j$(JOBS) all BUILD=build-bench OPT="-O3 -march=native -g"
 	@for b in $(patsubst $(BUILD)/%,build-bench/%,$(BENCH_BIN)); do echo "== $$b"; CL_BUILD=build-bench $$b || exit 1; done
 
 # The matcher benchmarks' shared synthetic pallets (tools/mkscenes, docs/models.md), and the PCL baseline
@@ -132,7 +134,7 @@ bench: deps-bench
 # (-Wno-array-bounds: GCC 12 misreads Eigen's SSE loads in umeyama, instantiated by PCL's registration headers.)
 PCL_PKGS := pcl_common pcl_features pcl_filters pcl_kdtree pcl_registration pcl_sample_consensus pcl_search \
             pcl_segmentation
-BENCH_MAKE := $(MAKE) --no-print-directory BUILD=build-bench OPT="-O3 -march=native -g"
+BENCH_MAKE := $(MAKE) --no-print-directory -j$(JOBS) BUILD=build-bench OPT="-O3 -march=native -g"
 .PHONY: bench-scenes bench-pcl
 bench: bench-pcl
 bench-scenes: deps-bench
@@ -158,12 +160,12 @@ bench-pcl-sweep: bench-scenes
 	@CL_BUILD=build-bench OMP_WAIT_POLICY=passive build-bench/bench/bench_match_pcl --sweep
 
 run: deps
-	@$(MAKE) --no-print-directory all
+	@$(MAKE) --no-print-directory -j$(JOBS) all
 	@tools/run.sh $(BUILD)
 
 # The laser-line extractor alone, on a synthetic frame with known truth.
 demo-extract: deps
-	@$(MAKE) --no-print-directory all
+	@$(MAKE) --no-print-directory -j$(JOBS) all
 	@tools/demo_extract.sh $(BUILD)
 
 install: all
@@ -178,7 +180,7 @@ TSAN_TESTS := test_ringbuf test_posesync
 TSAN_OBJ := $(patsubst %,build-tsan/%.o,src/ringbuf.c src/posesync.c src/pose.c src/error.c src/config.c src/log.c)
 .PHONY: tsan
 tsan: deps
-	@$(MAKE) --no-print-directory BUILD=build-tsan SAN=1 SANITIZERS="-fsanitize=thread -fno-omit-frame-pointer" \
+	@$(MAKE) --no-print-directory -j$(JOBS) BUILD=build-tsan SAN=1 SANITIZERS="-fsanitize=thread -fno-omit-frame-pointer" \
 	  $(TSAN_OBJ) $(patsubst %,build-tsan/tests/%.c.o,$(TSAN_TESTS))
 	@for t in $(TSAN_TESTS); do echo "  LD    build-tsan/tests/$$t"; \
 	  $(CXX) -fsanitize=thread -pthread build-tsan/tests/$$t.c.o $(TSAN_OBJ) $(LDLIBS) \
@@ -195,7 +197,7 @@ FUZZ_SECONDS ?= 60
 FUZZ_SRC := $(wildcard tests/fuzz/fuzz_*.c)
 FUZZ_NAMES := $(if $(FUZZ),$(FUZZ),$(patsubst tests/fuzz/fuzz_%.c,%,$(FUZZ_SRC)))
 FUZZ_SAN := -fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined
-FUZZ_MAKE := $(MAKE) --no-print-directory BUILD=build-fuzz CC=clang-14 CXX=clang++-14 SAN=1 \
+FUZZ_MAKE := $(MAKE) --no-print-directory -j$(JOBS) BUILD=build-fuzz CC=clang-14 CXX=clang++-14 SAN=1 \
 	SANITIZERS="$(FUZZ_SAN) -fsanitize=fuzzer-no-link"
 .PHONY: deps-fuzz fuzz-build fuzz
 deps-fuzz: deps
@@ -230,10 +232,10 @@ fuzz: fuzz-build
 SOAK_CYCLES ?= 200
 .PHONY: soak valgrind
 soak: deps
-	@$(MAKE) --no-print-directory $(BUILD)/cellsim $(BUILD)/clamplessd
+	@$(MAKE) --no-print-directory -j$(JOBS) $(BUILD)/cellsim $(BUILD)/clamplessd
 	@SOAK_CYCLES=$(SOAK_CYCLES) tools/soak.sh $(BUILD)
 valgrind: deps
-	@$(MAKE) --no-print-directory $(BUILD)/cellsim $(BUILD)/clamplessd
+	@$(MAKE) --no-print-directory -j$(JOBS) $(BUILD)/cellsim $(BUILD)/clamplessd
 	@tools/soak.sh --valgrind $(BUILD)
 
 clean:
