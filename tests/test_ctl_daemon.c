@@ -362,9 +362,12 @@ static void status_reports_counters(void **state)
 	assert_false(json_is_true(json_object_get(s, "manual")));
 	json_t *cam = json_object_get(s, "camera"), *mb = json_object_get(s, "modbus"), *acq = json_object_get(s, "acquisition");
 	assert_string_equal(json_string_value(json_object_get(cam, "backend")), "aravis");
-	assert_true(json_integer_value(json_object_get(cam, "frames")) > 5);
+	/* found at start (it streamed), then stopped: no scan is running or coming */
+	assert_true(json_is_true(json_object_get(cam, "ok")));
+	assert_true(json_is_true(json_object_get(cam, "stopped_between_scans")));
+	assert_false(json_is_true(json_object_get(cam, "streaming")));
 	assert_non_null(json_object_get(cam, "lost"));
-	assert_true(json_integer_value(json_object_get(acq, "frames")) > 5);
+	assert_non_null(json_object_get(acq, "frames"));
 	assert_true(json_is_true(json_object_get(mb, "link_up")));
 	assert_true(json_integer_value(json_object_get(mb, "polls")) > 10);
 	assert_int_equal(json_integer_value(json_object_get(mb, "poll_errors")), 0);
@@ -523,6 +526,13 @@ static void manual_scan_frame_cloud_view(void **state)
 	assert_true(points > 50000);
 	json_t *dets = json_object_get(T.scan, "detections");
 	assert_true(json_array_size(json_object_get(dets, "detections")) >= 1);
+	/* the camera was started for the scan and stopped after it */
+	json_t *s = ctl_json("status --json%s", "");
+	json_t *acq = json_object_get(s, "acquisition");
+	assert_true(json_integer_value(json_object_get(acq, "resumes")) >= 1);
+	assert_true(json_integer_value(json_object_get(acq, "scanned")) > 50);
+	assert_int_equal(json_integer_value(json_object_get(acq, "camera_errors")), 0);
+	json_decref(s);
 
 	/* the cloud: a PLY with the scan's points, and points on every true part */
 	char ply[128];

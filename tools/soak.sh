@@ -184,14 +184,10 @@ inject() {
 		wait_recovered "$before" ;;
 	camera_stop)
 		simctl "camera_stop mid_sweep" >/dev/null
-		# The camera is gone when its frame count stops; bring it back a moment later.
-		local f0 f1 t0=$SECONDS
-		f0=$(sim_field frames)
-		while [ $((SECONDS - t0)) -lt 60 ]; do
-			sleep 0.3; f1=$(sim_field frames)
-			[ "$f1" = "$f0" ] && break
-			f0=$f1
-		done
+		# Armed, it strikes in the next sweep; bring the camera back a moment after. (Its frame count
+		# is no sign: the daemon stops the camera between scans.)
+		local t0=$SECONDS
+		while [ $((SECONDS - t0)) -lt 60 ] && [ "$(sim_field camera)" != stopped ]; do sleep 0.2; done
 		simctl "camera_stop off" >/dev/null
 		sleep 0.$((RANDOM % 10))
 		simctl camera_start >/dev/null

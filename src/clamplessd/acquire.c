@@ -3,7 +3,8 @@
  * It blocks on the camera only. Nothing here allocates, locks or logs: the event loop reads the counters. A
  * frame newer than the last robot pose sample waits (in a small preallocated queue) until the pose stream has
  * passed it, so its pose is interpolated, never extrapolated; one that waits longer than pose_wait_ns is
- * dropped and counted. */
+ * dropped and counted. Between scans the camera is stopped (daemon.camera_between_scans): starting it again
+ * allocates its buffers, before a scan's sweep begins, never during one. */
 #include "daemon.h"
 
 #include "clampless/error.h"
@@ -93,14 +94,30 @@ static void *acq_main(void *arg)
 	while (atomic_load(&a->run)) {
 		if (atomic_exchange(&a->reopen_request, false))
 			atomic_store(&a->camera_ok, false); /* the loop saw the frames stop: reopen as after an error */
-		if (!atomic_load(&a->camera_ok)) {
-			/* The camera was lost: stop and start again reopens it (camera.h); wait between tries. */
+		if (a->stop_between_scans && atomic_load(&a->camera_ok) && !atomic_load(&a->scanning) &&
+		    now_ns() >= atomic_load(&a->stream_until_ns)) {
+			/* No scan running or coming: pause. A lost camera is still reopened (then paused), so the
+			 * status tells whether it is there; one lost while paused shows when it is started again. */
+			if (a->streaming) {
+				cl_camera_stop(a->cam);
+				a->streaming = false;
+			}
+			struct timespec ts = { 0, 5000000 };
+			nanosleep(&ts, NULL);
+			resolve_pending(a, false);
+			continue;
+		}
+		if (!atomic_load(&a->camera_ok) || !a->streaming) {
+			/* Paused, or lost: stop and start again (re)opens it (camera.h); wait between failed tries. */
+			bool resume = atomic_load(&a->camera_ok);
 			cl_camera_stop(a->cam);
-			if (cl_camera_start(a->cam) == 0) {
+			a->streaming = cl_camera_start(a->cam) == 0;
+			if (a->streaming) {
 				atomic_store(&a->camera_ok, true);
-				atomic_fetch_add(&a->c.reopen_ok, 1);
+				atomic_fetch_add(resume ? &a->c.resumes : &a->c.reopen_ok, 1);
 				backoff_ms = 50;
 			} else {
+				atomic_store(&a->camera_ok, false);
 				struct timespec ts = { backoff_ms / 1000, (backoff_ms % 1000) * 1000000L };
 				nanosleep(&ts, NULL);
 				backoff_ms = backoff_ms < 1000 ? backoff_ms * 2 : 1000;
@@ -116,6 +133,7 @@ static void *acq_main(void *arg)
 		if (rc < 0) {
 			atomic_fetch_add(&a->c.camera_errors, 1);
 			atomic_store(&a->camera_ok, false);
+			a->streaming = false;
 			continue;
 		}
 		atomic_fetch_add(&a->c.frames, 1);
@@ -153,8 +171,9 @@ int acq_start(struct acquisition *a)
 	a->snap_pixels = calloc((size_t)a->snap_width * a->snap_height, 1);
 	if (!a->snap_pixels)
 		return cl_errorf(-ENOMEM, "acquisition: out of memory");
-	int rc = cl_camera_start(a->cam);
+	int rc = cl_camera_start(a->cam); /* the camera is there at start, or the status says it is not */
 	atomic_store(&a->camera_ok, rc == 0);
+	a->streaming = rc == 0;
 	if (rc < 0)
 		atomic_fetch_add(&a->c.camera_errors, 1);
 	atomic_store(&a->run, true);
@@ -163,6 +182,11 @@ int acq_start(struct acquisition *a)
 		return cl_errorf(-rc, "acquisition: cannot start thread: %s", strerror(rc));
 	a->started = true;
 	return 0;
+}
+
+void acq_stream_for(struct acquisition *a, int for_ms)
+{
+	atomic_store(&a->stream_until_ns, for_ms > 0 ? now_ns() + (int64_t)for_ms * 1000000 : 0);
 }
 
 void acq_stop(struct acquisition *a)

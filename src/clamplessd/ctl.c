@@ -326,6 +326,7 @@ static void ms_step(struct ctl *c)
 		if ((now_ns() - c->ms_since_ns) / 1000000 < d->settle_ms)
 			return;
 		atomic_store(&d->acq.scanning, false);
+		acq_stream_for(&d->acq, 0);
 		cl_cell_io_set_output(d->io, CL_OUT_LASER, false);
 		c->ms = MS_DRAIN;
 		c->ms_since_ns = now_ns();
@@ -399,6 +400,7 @@ static int start_scan(struct ctl *c, uint64_t conn, const cl_ctl_req *req, const
 	c->ms_conn = conn;
 	c->ms_id = req->id ? json_incref(req->id) : NULL;
 	c->ms = MS_GOTO;
+	acq_stream_for(&d->acq, 10000); /* the camera starts while the robot goes to the sweep's start */
 	cl_tf a = cycle_sweep_pose(d, d->sweep_start);
 	if (ms_send(c, CL_CMD_MOVE_TO, &a, NULL, d->move_speed) < 0)
 		return 0; /* answered */
@@ -463,17 +465,19 @@ static json_t *status_json(struct ctl *c)
 	cl_ctl_server_stats ss;
 	cl_ctl_server_get_stats(c->srv, &ss);
 	const struct cycle_times *t = &d->times;
-	json_t *camera = json_pack("{s:s, s:b, s:I, s:I, s:I, s:I, s:I, s:I}", "backend",
+	json_t *camera = json_pack("{s:s, s:b, s:b, s:b, s:I, s:I, s:I, s:I, s:I, s:I}", "backend",
 				   d->acq.cam ? cl_camera_backend(d->acq.cam) : "none", "ok", atomic_load(&d->acq.camera_ok),
+				   "streaming", atomic_load(&d->acq.streaming), "stopped_between_scans", d->acq.stop_between_scans,
 				   "frames", (json_int_t)cs.complete, "incomplete", (json_int_t)cs.incomplete, "lost",
 				   (json_int_t)cs.lost, "resent", (json_int_t)cs.resent, "timeouts", (json_int_t)cs.timeouts,
 				   "reopened", (json_int_t)cs.reopened);
-	json_t *acq = json_pack("{s:I, s:I, s:I, s:I, s:I, s:I, s:I, s:I, s:f, s:b, s:i}", "frames",
+	json_t *acq = json_pack("{s:I, s:I, s:I, s:I, s:I, s:I, s:I, s:I, s:I, s:f, s:b, s:i}", "frames",
 				(json_int_t)atomic_load(&a->frames), "scanned", (json_int_t)atomic_load(&a->scanned), "pushed",
 				(json_int_t)atomic_load(&a->pushed), "no_pose", (json_int_t)atomic_load(&a->no_pose),
 				"pose_late", (json_int_t)atomic_load(&a->pose_late), "ring_full",
 				(json_int_t)atomic_load(&a->ring_full), "camera_errors",
 				(json_int_t)atomic_load(&a->camera_errors), "reopen_ok", (json_int_t)atomic_load(&a->reopen_ok),
+				"resumes", (json_int_t)atomic_load(&a->resumes),
 				"extract_ms", (double)atomic_load(&a->extract_ns) / 1e6, "scanning",
 				atomic_load(&d->acq.scanning), "rt_priority", d->acq.rt_priority);
 	json_t *ring = json_pack("{s:i, s:i, s:I, s:I}", "capacity", d->ring ? (int)cl_ringbuf_capacity(d->ring) : 0,

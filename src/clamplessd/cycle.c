@@ -209,6 +209,8 @@ static void start_scan(struct daemon *d)
 	d->times.frames = 0;
 	d->times.last_profile_ns = 0;
 	memset(&d->times.dropped, 0, sizeof d->times.dropped);
+	acq_stream_for(&d->acq, 10000); /* the camera starts while the robot goes to the sweep's start */
+	d->times.camera_frames_at_goto = atomic_load(&d->acq.c.frames);
 	cl_tf a = cycle_sweep_pose(d, d->sweep_start);
 	set_state(d, ST_SCAN_GOTO);
 	send_move(d, CL_CMD_MOVE_TO, &a, NULL, d->move_speed);
@@ -580,6 +582,10 @@ void cycle_tick(struct daemon *d)
 			break;
 		if (mp < 0)
 			break; /* a fault: handled above on the next tick */
+		/* the camera (started again for this scan) has sent a frame; one that does not within 3 s is
+		 * lost, and the sweep's end says so (camera trouble: rescan once, then ALARM) */
+		if (atomic_load(&d->acq.c.frames) == d->times.camera_frames_at_goto && since_ms(d) < 3000)
+			break;
 		output(d, CL_OUT_LASER, true);
 		atomic_store(&d->acq.scanning, true);
 		d->times.t_sweep_start = now;
@@ -608,6 +614,7 @@ void cycle_tick(struct daemon *d)
 		if (since_ms(d) < d->settle_ms && d->times.last_profile_ns < d->times.t_sweep_end)
 			break;
 		atomic_store(&d->acq.scanning, false);
+		acq_stream_for(&d->acq, 0);
 		output(d, CL_OUT_LASER, false);
 		drain_ring(d);
 		{

@@ -38,6 +38,7 @@ struct acq_counters {
 	atomic_uint_fast64_t ring_full;    /* dropped: consumer too slow */
 	atomic_uint_fast64_t camera_errors; /* -CL_EIO from the camera (lost) */
 	atomic_uint_fast64_t reopen_ok;
+	atomic_uint_fast64_t resumes;      /* camera started again for a scan after a pause */
 	atomic_uint_fast64_t extract_ns;   /* time spent extracting + triangulating, for the breakdown */
 	atomic_int_fast64_t last_frame_ns; /* host time of the last frame scanned */
 };
@@ -49,6 +50,11 @@ struct acquisition {
 	atomic_bool scanning; /* frames are turned into profiles (laser on, sweep running) */
 	atomic_bool camera_ok;
 	atomic_bool reopen_request; /* set by the loop: stop and start the camera again */
+	/* Between scans the camera is stopped (stop_between_scans): it streams while scanning, and until
+	 * stream_until_ns (host time), which the loop sets when a scan is coming. */
+	bool stop_between_scans;
+	atomic_int_fast64_t stream_until_ns;
+	atomic_bool streaming; /* the camera is started (the thread's to change) */
 	struct acq_counters c;
 	cl_camera *cam;
 	const cl_camera_model *model;
@@ -70,6 +76,8 @@ struct acquisition {
 };
 
 int acq_start(struct acquisition *a);
+/* A scan is coming: have the camera streaming for the next 10 s (or stop it now, for_ms 0). */
+void acq_stream_for(struct acquisition *a, int for_ms);
 void acq_stop(struct acquisition *a);
 
 /* ---- the cycle (cycle.c) ---- */
@@ -104,6 +112,7 @@ struct cycle_times {
 	int64_t robot_ns; /* time robot motions took */
 	double extract_ms, match_ms; /* extract_ms: the acquisition's running total when the cycle began */
 	uint64_t camera_errors_at_start;
+	uint64_t camera_frames_at_goto; /* the camera's frame count when the scan was asked for */
 	uint64_t frames, points;
 	cl_tri_counts dropped; /* why profile entries gave no point, summed over the scan */
 };

@@ -115,7 +115,7 @@ static int load_settings(struct daemon *d)
 {
 	static const char *const known[] = { "recipe", "journal", "cycles", "poll_ms", "settle_ms", "vacuum_timeout_ms",
 					      "motion_timeout_ms", "move_speed_mm_s", "approach_speed_mm_s", "ring_slots",
-					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", "ctl_socket", "pose_time",
+					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", "ctl_socket", "pose_time", "camera_between_scans",
 					      "ctl_group", NULL };
 	int rc;
 	if ((rc = cl_config_check_keys(d->cfg, "daemon", known)) < 0)
@@ -171,6 +171,13 @@ static int load_settings(struct daemon *d)
 	if ((rc = cl_config_enum(d->cfg, "daemon.pose_time", pose_times, 1, &pose_time)) < 0)
 		return rc;
 	d->pose_time_robot_clock = pose_time == 1;
+	/* stop: the camera streams from a scan's approach to its end only (matching gets the CPU and the link);
+	 * stream: always (a camera slow to restart) */
+	static const char *const between[] = { "stop", "stream", NULL };
+	int keep_streaming;
+	if ((rc = cl_config_enum(d->cfg, "daemon.camera_between_scans", between, 0, &keep_streaming)) < 0)
+		return rc;
+	d->acq.stop_between_scans = keep_streaming == 0;
 	const char *scan_dir;
 	if ((rc = cl_config_string(d->cfg, "daemon.scan_dir", "", &scan_dir)) < 0)
 		return rc;

@@ -957,10 +957,10 @@ void sim_control(struct sim *s, const char *line, char *out, size_t n)
 	} else if (!strcmp(cmd, "status")) {
 		cl_tf T = sim_pose_at(s, now);
 		snprintf(out, n, "ok state=%s fault=%s ack=%u done=%u held=%d vacuum_ok=%d pallet=%d in_pos=%d "
-			 "pose=%.3f,%.3f,%.3f frames=%lu\n",
+			 "pose=%.3f,%.3f,%.3f frames=%lu camera=%s\n",
 			 cl_cellmap_state_name(s->state), cl_cellmap_fault_name(s->state == CL_STATE_FAULT ? s->fault : 0),
 			 s->ack_seq, s->done_seq, s->held, s->vacuum_ok, s->pallet, s->pallet_in_pos, T.t[0], T.t[1],
-			 T.t[2], atomic_load(&s->frames));
+			 T.t[2], atomic_load(&s->frames), atomic_load(&s->camera_running) ? "running" : "stopped");
 	} else {
 		snprintf(out, n, "error unknown command '%s' (stall on|off, vacuum_loss on|off, camera_stop now|mid_sweep|off, "
 			 "camera_start, packet_loss R, drop_modbus [ms], estop on|off, nudge on|off, status)\n", line);
