@@ -168,7 +168,7 @@ wait_state() {
 }
 
 declare -A injected recovered
-kinds=(packet_loss camera_stop drop_modbus vacuum_loss stall daemon_kill)
+kinds=(packet_loss camera_stop drop_modbus vacuum_loss stall daemon_kill nudge)
 for k in "${kinds[@]}"; do injected[$k]=0; recovered[$k]=0; done
 bag=()
 
@@ -209,6 +209,14 @@ inject() {
 		sleep $((1 + RANDOM % 5))
 		simctl "stall off" >/dev/null
 		wait_recovered "$before" ;;
+	nudge)
+		# Armed: the next pick shoves its part instead of taking it; the daemon must look again and
+		# go on (the part it missed is placed later, or the cycle ends without placing it twice).
+		simctl "nudge on" >/dev/null
+		local ok=0
+		wait_recovered "$before" || ok=1
+		simctl "nudge off" >/dev/null
+		return $ok ;;
 	daemon_kill)
 		sleep 0.$((RANDOM % 10))
 		end_run
