@@ -127,21 +127,30 @@ start_daemon() {
 }
 # The daemon's figures a run: sampled once it finished its first cycle (warm: models loaded, camera open).
 best_cycles=-1
+camera_stopped() {
+	"$build/clamplessctl" status --json --socket "$work/ctl.sock" 2>/dev/null | grep -q '"streaming": *false'
+}
 sample_run() {
 	local done_now; done_now=$(jcount cycle_end)
-	if [ -z "$run_rss0" ] && [ "$done_now" -gt "$run_start_cycles" ]; then
+	if [ -z "$run_rss0" ] && [ "$done_now" -gt "$run_start_cycles" ] && camera_stopped; then
 		run_rss0=$(rss_kb "$d_pid"); run_fd0=$(nfds "$d_pid")
 	fi
-	# the run's resident memory after each cycle, to tell growth that levels off from a leak
-	if [ "$done_now" != "${rss_logged_at:-}" ] && [ "$done_now" -gt "$run_start_cycles" ]; then
-		echo "$((done_now - run_start_cycles)) $(rss_kb "$d_pid")" >>"$work/rss_run$runs.log"
+	# the run's resident memory after each cycle, to tell growth that levels off from a leak; taken while the
+	# camera is stopped (between scans), as its ~30 MB of frame buffers exist only while it streams
+	if [ "$done_now" != "${rss_logged_at:-}" ] && [ "$done_now" -gt "$run_start_cycles" ] && camera_stopped; then
+		echo "$((done_now - run_start_cycles)) $(rss_kb "$d_pid") $(nfds "$d_pid")" >>"$work/rss_run$runs.log"
 		rss_logged_at=$done_now
 	fi
 }
 end_run() { # before a kill or at the end: keep the longest run's start and end figures
 	local n=$(( $(jcount cycle_end) - run_start_cycles ))
 	if [ -n "$run_rss0" ] && [ "$n" -gt "$best_cycles" ]; then
-		best_cycles=$n; best_run=$runs; rss0=$run_rss0; fd0=$run_fd0; rss1=$(rss_kb "$d_pid"); fd1=$(nfds "$d_pid")
+		best_cycles=$n; best_run=$runs; rss0=$run_rss0; fd0=$run_fd0
+		# the last figures taken with the camera stopped, like the first
+		local last; last=$(tail -n 1 "$work/rss_run$runs.log" 2>/dev/null)
+		rss1=$(echo "$last" | cut -s -d' ' -f2); fd1=$(echo "$last" | cut -s -d' ' -f3)
+		[ -n "$rss1" ] || rss1=$(rss_kb "$d_pid")
+		[ -n "$fd1" ] || fd1=$(nfds "$d_pid")
 	fi
 }
 # A fault is recovered from when the daemon finishes a cycle after it (cycle_end passes $1, the count when
