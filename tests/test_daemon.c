@@ -324,6 +324,35 @@ static void missed_pick_rescans_and_picks_where_it_lies(void **state)
 	json_decref(r);
 }
 
+/* The camera is stopped between scans; one that vanishes meanwhile (power-cycled while the robot picks) and comes
+ * back is started again for the next pallet's scan, which completes: no camera trouble, no alarm. */
+static void camera_power_cycled_between_scans(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
+	cell_init(&c, "camidle");
+	start_sim(&c, 11, NULL);
+	start_daemon(&c, 2, NULL);
+	if (journal_wait(&c, "picked", 1, 60000) < 0) /* the first scan is done: the camera is stopped now */
+		fail_msg("no pick; see %s", c.daemon.err_path);
+	sim_cmd(&c, "camera_stop now");
+	struct timespec ts = { 0, 500000000 };
+	nanosleep(&ts, NULL);
+	sim_cmd(&c, "camera_start");
+	assert_int_equal(daemon_wait(&c, 120000), 0);
+	json_t *r = stop_sim_report(&c);
+	int scans = journal_count(&c, "scan", NULL), ends = journal_count(&c, "cycle_end", NULL);
+	fprintf(stderr, "camera power-cycled between scans: %d cycles, %d scans, %d alarms\n", ends, scans,
+		journal_count(&c, "alarm", NULL));
+	assert_int_equal(ends, 2);
+	assert_int_equal(scans, 2); /* the second pallet's scan needed no rescan */
+	assert_int_equal(test_count_lines(c.journal, "\"camera_lost\":true"), 0);
+	assert_int_equal(journal_count(&c, "alarm", NULL), 0);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
 static void modbus_dropped_mid_cycle_resumes(void **state)
 {
 	(void)state;
@@ -503,6 +532,7 @@ int main(void)
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test_teardown(full_cycle_places_within_tolerance, teardown),
 		cmocka_unit_test_teardown(missed_pick_rescans_and_picks_where_it_lies, teardown),
+		cmocka_unit_test_teardown(camera_power_cycled_between_scans, teardown),
 		cmocka_unit_test_teardown(modbus_dropped_mid_cycle_resumes, teardown),
 		cmocka_unit_test_teardown(camera_stopped_mid_sweep_rescans, teardown),
 		cmocka_unit_test_teardown(vacuum_lost_in_transfer_alarms, teardown),
