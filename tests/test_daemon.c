@@ -311,6 +311,8 @@ static void missed_pick_rescans_and_picks_where_it_lies(void **state)
 	int picks = journal_count(&c, "picked", &picked_ok);
 	journal_count(&c, "placed", &placed_ok);
 	json_t *sum = json_object_get(r, "summary");
+	/* the latency is the first scan's, however many rescans the cycle took later */
+	assert_int_equal(test_count_lines(c.journal, "\"latency_ms\":-"), 0);
 	fprintf(stderr, "nudged pick: %d picks (%d ok), %d scans, %d placed, place error max %.3f mm\n", picks, picked_ok,
 		journal_count(&c, "scan", NULL), placed_ok, json_number_value(json_object_get(sum, "place_err_mm_max")));
 	assert_int_equal(picks - picked_ok, 1);
@@ -346,8 +348,9 @@ static void camera_power_cycled_between_scans(void **state)
 	fprintf(stderr, "camera power-cycled between scans: %d cycles, %d scans, %d alarms\n", ends, scans,
 		journal_count(&c, "alarm", NULL));
 	assert_int_equal(ends, 2);
-	assert_int_equal(scans, 2); /* the second pallet's scan needed no rescan */
+	assert_true(scans >= 2); /* one a pallet, and one after a missed pick (if the matcher missed one) */
 	assert_int_equal(test_count_lines(c.journal, "\"camera_lost\":true"), 0);
+	assert_int_equal(test_count_lines(c.journal, "\"rescan\":1"), 0); /* no scan was redone for the camera */
 	assert_int_equal(journal_count(&c, "alarm", NULL), 0);
 	assert_no_double_place(r);
 	json_decref(r);

@@ -501,7 +501,7 @@ static json_t *status_json(struct ctl *c)
 	json_t *last = json_pack("{s:I, s:s, s:I, s:I, s:f, s:f, s:f, s:f, s:f}", "cycle", (json_int_t)d->cycle, "pallet",
 				 d->pallet, "frames", (json_int_t)t->frames, "points", (json_int_t)t->points, "sweep_ms",
 				 ms_between(t->t_sweep_start, t->t_sweep_end), "match_ms", t->match_ms, "robot_ms",
-				 (double)t->robot_ns / 1e6, "first_target_ms", ms_between(t->t_sweep_end, t->t_first_target),
+				 (double)t->robot_ns / 1e6, "first_target_ms", t->t_first_target ? t->latency_ms : -1.0,
 				 "total_ms", ms_between(t->t_begin, t->t_end ? t->t_end : 0));
 	json_object_set_new(last, "dropped",
 			    json_pack("{s:i, s:i, s:i, s:i}", "no_line", (int)t->dropped.no_line, "invalid", (int)t->dropped.invalid,

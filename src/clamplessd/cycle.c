@@ -296,8 +296,10 @@ static void begin_move(struct daemon *d, int index)
 		send_move(d, CL_CMD_MOVE_LINEAR, &d->plan.T_W_T[CL_MOVE_APPROACH], NULL, d->approach_speed);
 	} else {
 		bool linear = index == CL_MOVE_PICK || index == CL_MOVE_LIFT || index == CL_MOVE_PLACE || index == CL_MOVE_RETREAT;
-		if (!d->times.t_first_target)
+		if (!d->times.t_first_target) {
 			d->times.t_first_target = now_ns();
+			d->times.latency_ms = d->times.t_sweep_end ? (double)(d->times.t_first_target - d->times.t_sweep_end) / 1e6 : -1;
+		}
 		send_move(d, linear ? CL_CMD_MOVE_LINEAR : CL_CMD_MOVE_TO, &d->plan.T_W_T[index], NULL,
 			  linear ? d->approach_speed : d->move_speed);
 	}
@@ -706,7 +708,7 @@ void cycle_tick(struct daemon *d)
 			for (int s = 0; s < d->recipe->n_steps; s++)
 				placed += d->step_placed[s], skipped += !d->step_placed[s];
 			double sweep_ms = (double)(t->t_sweep_end - t->t_sweep_start) / 1e6;
-			double latency_ms = t->t_first_target && t->t_sweep_end ? (double)(t->t_first_target - t->t_sweep_end) / 1e6 : -1;
+			double latency_ms = t->t_first_target ? t->latency_ms : -1;
 			cl_notice("cycle %llu done: %d placed, %d skipped; sweep %.0f ms, extraction %.1f ms, matching %.1f ms, "
 				  "robot %.0f ms, sweep end to first target %.1f ms, total %.0f ms",
 				  (unsigned long long)d->cycle, placed, skipped, sweep_ms,
