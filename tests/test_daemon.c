@@ -30,6 +30,7 @@
 struct cell {
 	char dir[128];
 	char sim_sock[100], ctl_sock[100], journal[200], report[200], truth[200], recipe[200];
+	const char *scene; /* the first pallet (cellsim --scene); NULL: tests/data/scene_three.json */
 	int port;
 	struct test_proc sim, daemon;
 };
@@ -99,7 +100,8 @@ static void start_sim(struct cell *c, int seed, const char *fault)
 	snprintf(seed_s, sizeof seed_s, "sim.seed=%d", seed); /* the later pallets, and the sensor noise */
 	/* a known pallet (three parts lying as the recipe expects), so the checks do not hang on a random layout */
 	const char *args[40] = { "--config", "config/sim.conf", "--modbus-port", "0", "--control", c->sim_sock,
-				 "--report", c->report, "--truth", c->truth, "--scene", "tests/data/scene_three.json",
+				 "--report", c->report, "--truth", c->truth, "--scene",
+				 c->scene ? c->scene : "tests/data/scene_three.json",
 				 "--set", seed_s };
 	int n = 14;
 	for (int i = 0; sim_fast[i]; i++)
@@ -356,6 +358,33 @@ static void camera_power_cycled_between_scans(void **state)
 	json_decref(r);
 }
 
+/* The pallet lacks the pin the recipe's last step needs: the daemon looks once more, then skips that step and
+ * finishes the cycle (a part that is not there costs one sweep, and is never "found"). */
+static void missing_part_looked_for_once_then_skipped(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
+	cell_init(&c, "nopin");
+	c.scene = "tests/data/scene_no_pin.json";
+	start_sim(&c, 11, NULL);
+	start_daemon(&c, 1, NULL);
+	assert_int_equal(daemon_wait(&c, 120000), 0);
+	json_t *r = stop_sim_report(&c);
+	int placed_ok = 0;
+	journal_count(&c, "placed", &placed_ok);
+	int scans = journal_count(&c, "scan", NULL), skipped = journal_count(&c, "skipped", NULL);
+	fprintf(stderr, "no pin on the pallet: %d scans, %d placed, %d skipped\n", scans, placed_ok, skipped);
+	assert_int_equal(test_count_lines(c.daemon.err_path, "rescanning the pallet once before skipping"), 1);
+	assert_int_equal(scans, 2);
+	assert_int_equal(skipped, 1);
+	assert_int_equal(test_count_lines(c.journal, "no pin found"), 1);
+	assert_int_equal(placed_ok, 2);
+	assert_int_equal(journal_count(&c, "cycle_end", NULL), 1);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
 static void modbus_dropped_mid_cycle_resumes(void **state)
 {
 	(void)state;
@@ -536,6 +565,7 @@ int main(void)
 		cmocka_unit_test_teardown(full_cycle_places_within_tolerance, teardown),
 		cmocka_unit_test_teardown(missed_pick_rescans_and_picks_where_it_lies, teardown),
 		cmocka_unit_test_teardown(camera_power_cycled_between_scans, teardown),
+		cmocka_unit_test_teardown(missing_part_looked_for_once_then_skipped, teardown),
 		cmocka_unit_test_teardown(modbus_dropped_mid_cycle_resumes, teardown),
 		cmocka_unit_test_teardown(camera_stopped_mid_sweep_rescans, teardown),
 		cmocka_unit_test_teardown(vacuum_lost_in_transfer_alarms, teardown),

@@ -333,6 +333,17 @@ static void next_step(struct daemon *d)
 	}
 	d->step = s;
 	int rc = cl_planner_plan_step(&d->limits, &d->cell, d->recipe, s, d->parts, d->n_parts, d->taken, &d->plan);
+	if (rc < 0 && !d->looked_again) {
+		/* Missing, ambiguous or obstructed on this scan: one more look before giving up (another scan's
+		 * noise and frames often settle an ambiguous fit). Once a cycle: a part that is not there costs
+		 * one sweep, not one a step. */
+		d->looked_again = true;
+		cl_warn("cycle %llu: step %d: %s: rescanning the pallet once before skipping it", (unsigned long long)d->cycle,
+			s, cl_err_msg());
+		d->rescans = 0;
+		start_scan(d);
+		return;
+	}
 	if (rc < 0) {
 		cl_warn("cycle %llu: step %d skipped: %s", (unsigned long long)d->cycle, s, cl_err_msg());
 		d->step_done[s] = 1;
@@ -572,6 +583,7 @@ void cycle_tick(struct daemon *d)
 		memset(d->step_done, 0, sizeof d->step_done);
 		memset(d->step_placed, 0, sizeof d->step_placed);
 		memset(d->step_missed, 0, sizeof d->step_missed);
+		d->looked_again = false;
 		memset(&d->times, 0, sizeof d->times);
 		d->times.t_begin = now;
 		d->times.extract_ms = (double)atomic_load(&d->acq.c.extract_ns) / 1e6; /* the counter's value now */

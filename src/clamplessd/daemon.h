@@ -185,6 +185,7 @@ struct daemon {
 	uint8_t step_done[CL_JOURNAL_MAX_STEPS];
 	uint8_t step_placed[CL_JOURNAL_MAX_STEPS];
 	uint8_t step_missed[CL_JOURNAL_MAX_STEPS]; /* a pick of this step found no vacuum-ok (rescanned once) */
+	bool looked_again; /* this cycle rescanned once for a step it could not plan */
 	int step;          /* the step being worked on */
 	cl_pick_plan plan;
 	int move_index;    /* CL_MOVE_* of plan being executed */
