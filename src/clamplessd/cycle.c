@@ -216,6 +216,13 @@ static void start_scan(struct daemon *d)
 	send_move(d, CL_CMD_MOVE_TO, &a, NULL, d->move_speed);
 }
 
+/* A fresh look at the pallet mid-cycle (the old picture is stale): the camera-trouble retry count starts over. */
+static void rescan_pallet(struct daemon *d)
+{
+	d->rescans = 0;
+	start_scan(d);
+}
+
 static void *match_worker(void *arg)
 {
 	struct daemon *d = arg;
@@ -340,8 +347,7 @@ static void next_step(struct daemon *d)
 		d->looked_again = true;
 		cl_warn("cycle %llu: step %d: %s: rescanning the pallet once before skipping it", (unsigned long long)d->cycle,
 			s, cl_err_msg());
-		d->rescans = 0;
-		start_scan(d);
+		rescan_pallet(d);
 		return;
 	}
 	if (rc < 0) {
@@ -393,8 +399,7 @@ static void move_done(struct daemon *d)
 		if (!d->step_missed[d->step]) {
 			d->step_missed[d->step] = 1;
 			cl_warn("cycle %llu: step %d: missed pick: rescanning the pallet", (unsigned long long)d->cycle, d->step);
-			d->rescans = 0;
-			start_scan(d);
+			rescan_pallet(d);
 		} else {
 			set_state(d, ST_NEXT_STEP);
 		}
@@ -429,8 +434,7 @@ static void resume(struct daemon *d)
 	if (d->holding) {
 		begin_move(d, CL_MOVE_LIFT);
 	} else if (d->cycle_open) {
-		d->rescans = 0;
-		start_scan(d);
+		rescan_pallet(d);
 	} else {
 		set_state(d, ST_WAIT_PALLET);
 	}

@@ -108,8 +108,8 @@ cl_tf cycle_sweep_pose(const struct daemon *d, const double xy[2]);
 
 struct cycle_times {
 	int64_t t_begin, t_sweep_start, t_sweep_end, t_match_start, t_match_end, t_first_target, t_end;
-	double latency_ms; /* the first target after the end of the sweep whose scan planned it (-1: none yet);
-			    * a later rescan moves t_sweep_end, not this */
+	double latency_ms; /* from the end of the sweep whose scan planned the first target to that target (set
+			    * with t_first_target; -1 when no sweep had ended); a later rescan moves t_sweep_end, not this */
 	int64_t last_profile_ns; /* the newest profile taken into the cloud (its frame's time) */
 	int64_t robot_ns; /* time robot motions took */
 	double extract_ms, match_ms; /* extract_ms: the acquisition's running total when the cycle began */

@@ -506,7 +506,8 @@ static void try_pick(struct sim *s, double now)
 		}
 	}
 	bool ok = best >= 0 && best_mm <= s->cfg.pick_tol_mm && best_deg <= s->cfg.pick_tol_deg;
-	struct event *e = add_event(s, ok ? EV_PICK : EV_PICK_FAILED, now);
+	bool slip = ok && s->faults.nudge;
+	struct event *e = add_event(s, ok && !slip ? EV_PICK : EV_PICK_FAILED, now);
 	if (e && best >= 0) {
 		e->part = best;
 		e->model = s->parts[best].model;
@@ -520,7 +521,7 @@ static void try_pick(struct sim *s, double now)
 		return;
 	}
 	struct sim_part *p = &s->parts[best];
-	if (s->faults.nudge) {
+	if (slip) {
 		/* one shot: the cup lands on the part's edge and shoves it instead of sealing (turned about the
 		 * grasp point, then slid along the pallet's x); the scan the daemon took no longer shows where it is */
 		s->faults.nudge = false;
@@ -531,8 +532,6 @@ static void try_pick(struct sim *s, double now)
 			T.t[k] += G.t[k];
 		T.t[0] += 5;
 		p->T_P_M = T;
-		if (e)
-			e->kind = EV_PICK_FAILED;
 		cl_warn("cellsim: pick slipped (fault nudge): part %d shoved 5 mm, 4 deg", best);
 		sync_scene(s);
 		return;
