@@ -239,6 +239,21 @@ static int journal_count(struct cell *c, const char *type, int *ok)
 	return jc.n;
 }
 
+/* The first scan's match: how many clusters it had, and how many of them were matched during the sweep. */
+struct jmatch {
+	int n, clusters, during;
+};
+
+static int jmatch_fn(json_t *rec, void *user)
+{
+	struct jmatch *m = user;
+	if (!strcmp(json_string_value(json_object_get(rec, "type")), "detections") && m->n++ == 0) {
+		m->clusters = (int)json_integer_value(json_object_get(rec, "clusters"));
+		m->during = (int)json_integer_value(json_object_get(rec, "clusters_during_sweep"));
+	}
+	return 0;
+}
+
 /* Wait until the journal holds n records of a type. */
 static int journal_wait(struct cell *c, const char *type, int n, int timeout_ms)
 {
@@ -290,6 +305,11 @@ static void full_cycle_places_within_tolerance(void **state)
 	assert_true(place_of(r, "pin"));
 	assert_int_equal(test_count_lines(c.journal, "refused"), 0);
 	assert_int_equal(places, placed_ok); /* the daemon's record and the truth agree */
+	/* the parts the laser passed first were matched while it swept on; the one it passed last after it */
+	struct jmatch jm = { 0 };
+	cl_journal_read(c.journal, jmatch_fn, &jm, NULL);
+	fprintf(stderr, "full cycle: %d of %d clusters matched during the sweep\n", jm.during, jm.clusters);
+	assert_true(jm.during >= 1 && jm.during < jm.clusters);
 	assert_int_equal(events(r, "drop"), 0);
 	assert_true(json_number_value(json_object_get(sum, "place_err_mm_max")) < 1.0);
 	assert_true(json_number_value(json_object_get(sum, "place_err_deg_max")) < 2.5);

@@ -643,6 +643,95 @@ static void deterministic_across_threads(void **state)
 	cl_cloud_finish(&c);
 }
 
+static int cmp_x(const void *a, const void *b)
+{
+	float x = ((const float *)a)[0], y = ((const float *)b)[0];
+	return (x > y) - (x < y);
+}
+
+/* A scan matched while it is taken: the laser (a plane x = c, sweeping towards +x) has left the first parts
+ * behind long before it ends; their clusters are matched early and reused, and the answer is the one matching
+ * the whole cloud gives. A plane that lies (it claims parts it has only half passed) costs time, not the answer:
+ * their clusters grow afterwards and are matched again. */
+static void matched_while_scanned(void **state)
+{
+	fixture *f = *state;
+	rng_state = 777;
+	part pts[5] = {
+		{ &f->bracket, rest(15, 40, 40) },  { &f->box, rest(100, 150, 50) }, { &f->step, rest(-120, 60, 140) },
+		{ &f->cyl, rest(0, 160, 140) },     { &f->bracket, rest(200, 260, 80) },
+	};
+	const int models[5] = { 0, 1, 2, 3, 0 };
+	scan_opts o = default_scan();
+	o.outliers = 0.05;
+	cl_cloud c;
+	scan(pts, 5, &o, &c);
+	qsort(c.xyz, c.n, 3 * sizeof(float), cmp_x); /* in the order the laser meets them */
+	cl_match_result whole;
+	assert_int_equal(cl_match_run(f->m, &c, &whole), 0);
+	assert_int_equal(whole.n_detections, 5);
+	assert_int_equal(whole.clusters_reused, 0);
+
+	for (int liar = 0; liar < 2; liar++) {
+		cl_match_scan *sc;
+		assert_int_equal(cl_match_scan_create(f->m, &sc), 0);
+		int matched = 0;
+		for (double at = 60; at <= 260; at += 20) {
+			cl_cloud part_cloud = c;
+			part_cloud.n = 0;
+			while (part_cloud.n < c.n && c.xyz[3 * part_cloud.n] < at)
+				part_cloud.n++;
+			/* the liar says the laser is 60 mm further than it is */
+			double ahead[4] = { 1, 0, 0, -(at + (liar ? 60 : 0)) };
+			int rc = cl_match_scan_update(sc, &part_cloud, ahead);
+			if (rc < 0)
+				fail_msg("update at x = %.0f: %s", at, cl_err_msg());
+			matched += rc;
+		}
+		cl_match_result r;
+		assert_int_equal(cl_match_scan_finish(sc, &c, &r), 0);
+		if (r.n_detections != 5)
+			fail_msg("liar %d: %zu detections of 5, %d unknown", liar, r.n_detections, r.unknown_clusters);
+		for (int i = 0; i < 5; i++)
+			expect_pose(f->m, &r, models[i], &pts[i].T_P_M, 0.2, 0.2);
+		assert_int_equal(r.unknown_clusters, 0);
+		/* the parts at x = 40 and 60 at least were left behind early; the one at 260 only at the end */
+		if (r.clusters_reused < 2 || r.clusters_reused > 4)
+			fail_msg("liar %d: %d clusters reused (matched early: %d)", liar, r.clusters_reused, matched);
+		if (liar)
+			assert_true(matched > r.clusters_reused); /* some early matches were of clusters still growing */
+		/* each detection as the whole cloud's match has it */
+		for (size_t i = 0; i < r.n_detections; i++) {
+			const cl_detection *d = find_det(&whole, r.detections[i].model, &r.detections[i].T_P_M);
+			assert_non_null(d);
+			double ang, tr;
+			cl_match_pose_error(f->m, d->model, &r.detections[i].T_P_M, &d->T_P_M, &ang, &tr);
+			if (tr > 0.02 || ang > 0.02 * DEG)
+				fail_msg("liar %d: detection %zu %.4f mm %.4f deg from the whole cloud's", liar, i, tr, ang / DEG);
+		}
+		cl_match_result_finish(&r);
+
+		/* cancelled: later updates do nothing, the finish still gives the whole answer */
+		cl_match_scan_reset(sc);
+		cl_match_scan_cancel(sc);
+		assert_int_equal(cl_match_scan_update(sc, &c, (double[4]){ 1, 0, 0, -1000 }), 0);
+		assert_int_equal(cl_match_scan_finish(sc, &c, &r), 0);
+		assert_int_equal(r.n_detections, 5);
+		assert_int_equal(r.clusters_reused, 0);
+		cl_match_result_finish(&r);
+		cl_match_scan_destroy(sc);
+	}
+	/* bad arguments */
+	cl_match_scan *sc;
+	assert_int_equal(cl_match_scan_create(NULL, &sc), -CL_EINVAL);
+	assert_int_equal(cl_match_scan_create(f->m, &sc), 0);
+	assert_int_equal(cl_match_scan_update(sc, &c, (double[4]){ NAN, 0, 0, 0 }), -CL_EINVAL);
+	assert_int_equal(cl_match_scan_update(sc, &c, NULL), -CL_EINVAL);
+	cl_match_scan_destroy(sc);
+	cl_match_result_finish(&whole);
+	cl_cloud_finish(&c);
+}
+
 static void bad_input(void **state)
 {
 	fixture *f = *state;
@@ -734,6 +823,7 @@ int main(void)
 		cmocka_unit_test(unknown_shapes),
 		cmocka_unit_test(ambiguous_view),
 		cmocka_unit_test(deterministic_across_threads),
+		cmocka_unit_test(matched_while_scanned),
 	};
 	/* CL_TEST_FILTER=name runs one test (while debugging) */
 	if (getenv("CL_TEST_FILTER"))

@@ -123,6 +123,7 @@ typedef struct cl_match_result {
 	cl_detection *detections; /* owned; free with cl_match_result_finish */
 	int n_clusters;           /* clusters searched */
 	int unknown_clusters;     /* clusters (or leftovers of clusters) that no model explains */
+	int clusters_reused;      /* clusters matched while the scan was taken (cl_match_scan_finish), 0 otherwise */
 	size_t n_points_used;     /* points above the pallet and not outliers */
 	double time_ms;           /* wall time of cl_match_run */
 } cl_match_result;
@@ -131,6 +132,32 @@ typedef struct cl_match_result {
  * models, NaN-only or empty cloud is not an error (no detections), out of memory. */
 int cl_match_run(cl_match *m, const cl_cloud *cloud, cl_match_result *out);
 void cl_match_result_finish(cl_match_result *r);
+
+/* Matching a scan while it is being taken: the clusters the laser has left behind are matched during the sweep,
+ * so that only those it swept last remain when it ends. The cloud grows by whole profiles (each call's cloud
+ * begins with the previous call's points); `ahead` is the newest profile's laser plane, oriented so that
+ * ahead[0..2] . p + ahead[3] > 0 (mm, in P) holds for the points still to come, and is <= 0 for every point
+ * already measured or never to be (the plane sweeps monotonically). A cluster counts as complete when its box,
+ * grown by a margin (10 mm and the clustering radius) and raised to the tallest model's height, is behind the
+ * plane. Its match is kept by the voxels it holds: the finish reuses it for a cluster holding the same voxels
+ * and matches every other one. The outlier test's references are fixed at the first update that holds enough
+ * voxels, so the final clusters are those of one consistent build. With pallet_fit_plane (a plane fitted to the
+ * whole cloud) nothing is matched early.
+ *
+ * Threads: one thread at a time calls update and finish (each runs like cl_match_run: the update on one worker
+ * thread, so that acquisition keeps a core; the finish on params.threads); cl_match_scan_cancel may be called
+ * from any thread and makes a running and every later update of this scan return at the next cluster. The
+ * matcher must outlive the scan and not change while it runs. */
+typedef struct cl_match_scan cl_match_scan;
+int cl_match_scan_create(cl_match *m, cl_match_scan **out);
+void cl_match_scan_destroy(cl_match_scan *s);
+/* Forget everything: a new scan begins. */
+void cl_match_scan_reset(cl_match_scan *s);
+/* Match the complete clusters of the scan so far that are not matched yet; returns how many it matched. */
+int cl_match_scan_update(cl_match_scan *s, const cl_cloud *cloud, const double ahead[4]);
+void cl_match_scan_cancel(cl_match_scan *s);
+/* The whole scan: as cl_match_run, reusing the clusters matched during it (out->clusters_reused). */
+int cl_match_scan_finish(cl_match_scan *s, const cl_cloud *cloud, cl_match_result *out);
 
 /* The result as JSON text (the `clamplessctl match` format), malloc'd for the caller; NULL when out of memory. */
 char *cl_match_result_json(const cl_match *m, const cl_match_result *r);

@@ -194,6 +194,8 @@ static void drain_ring(struct daemon *d)
 		d->times.frames++;
 		if (p->t_ns > d->times.last_profile_ns)
 			d->times.last_profile_ns = p->t_ns;
+		d->last_plane = p->laser_P;
+		d->have_plane = true;
 		d->times.dropped.no_line += p->dropped.no_line;
 		d->times.dropped.invalid += p->dropped.invalid;
 		d->times.dropped.grazing += p->dropped.grazing;
@@ -202,9 +204,12 @@ static void drain_ring(struct daemon *d)
 	}
 }
 
+static void match_begin_scan(struct daemon *d);
+
 static void start_scan(struct daemon *d)
 {
 	drain_ring(d); /* whatever was left over from before */
+	match_begin_scan(d);
 	d->cloud.n = 0;
 	d->times.frames = 0;
 	d->times.last_profile_ns = 0;
@@ -223,27 +228,104 @@ static void rescan_pallet(struct daemon *d)
 	start_scan(d);
 }
 
+/* ---- matching: the clusters behind the laser while it sweeps, the rest after it ---- */
+
+#define MATCH_UPDATE_EVERY_NS 200000000 /* a sweep of 3 s gets ~15 looks */
+
 static void *match_worker(void *arg)
 {
 	struct daemon *d = arg;
-	d->match_rc = cl_match_run(d->matcher, &d->cloud, &d->match_result);
+	if (d->match_job == MATCH_UPDATE)
+		d->match_rc = cl_match_scan_update(d->scan, &d->snap, d->snap_ahead);
+	else if (d->scan)
+		d->match_rc = cl_match_scan_finish(d->scan, &d->cloud, &d->match_result);
+	else
+		d->match_rc = cl_match_run(d->matcher, &d->cloud, &d->match_result);
 	atomic_store(&d->match_done, true);
 	cl_evloop_wake(d->loop);
 	return NULL;
+}
+
+static bool match_launch(struct daemon *d, int job)
+{
+	d->match_job = job;
+	atomic_store(&d->match_done, false);
+	int rc = pthread_create(&d->match_thread, NULL, match_worker, d);
+	if (rc != 0) {
+		alarm_now(d, "cannot start the matcher thread: %s", strerror(rc));
+		return false;
+	}
+	d->match_running = true;
+	return true;
+}
+
+void cycle_match_stop(struct daemon *d)
+{
+	if (d->match_running) {
+		cl_match_scan_cancel(d->scan);
+		pthread_join(d->match_thread, NULL);
+		d->match_running = false;
+	}
+	d->finish_pending = false;
+	if (d->scan && d->scan_for != d->matcher) { /* reloaded: a scan session belongs to one matcher */
+		cl_match_scan_destroy(d->scan);
+		d->scan = NULL;
+	}
+}
+
+/* A new scan: a session for it when matching during the sweep (the old one's updates are stopped first). */
+static void match_begin_scan(struct daemon *d)
+{
+	cycle_match_stop(d);
+	d->have_plane = false;
+	d->last_update_ns = 0;
+	d->updates = d->early_clusters = 0;
+	d->snap.n = 0;
+	if (!d->match_during_sweep)
+		return;
+	if (!d->scan) {
+		if (cl_match_scan_create(d->matcher, &d->scan) < 0) {
+			cl_warn("matching during the sweep is off for this scan: %s", cl_err_msg());
+			return;
+		}
+		d->scan_for = d->matcher;
+	}
+	cl_match_scan_reset(d->scan);
+}
+
+/* Mid-sweep, every MATCH_UPDATE_EVERY_NS while the worker is free: the cloud so far, and its newest profile's
+ * laser plane turned to face the way the sweep goes (the points ahead of it are still to come). */
+static void match_update_maybe(struct daemon *d, int64_t now)
+{
+	if (!d->scan || d->match_running || !d->have_plane || d->cloud.n == d->snap.n ||
+	    now - d->last_update_ns < MATCH_UPDATE_EVERY_NS)
+		return;
+	if (cl_cloud_reserve(&d->snap, d->cloud.capacity) < 0) /* as the cloud grows: by doubling */
+		return;
+	memcpy(d->snap.xyz, d->cloud.xyz, d->cloud.n * 3 * sizeof(float));
+	d->snap.n = d->cloud.n;
+	const double *n = d->last_plane.n;
+	double u[3] = { d->sweep_end[0] - d->sweep_start[0], d->sweep_end[1] - d->sweep_start[1], 0 };
+	/* the sweep's direction is given for the flange in P; the plane moves with it */
+	double sgn = n[0] * u[0] + n[1] * u[1] + n[2] * u[2] >= 0 ? 1 : -1;
+	for (int k = 0; k < 3; k++)
+		d->snap_ahead[k] = sgn * n[k];
+	d->snap_ahead[3] = sgn * d->last_plane.d;
+	d->last_update_ns = now;
+	match_launch(d, MATCH_UPDATE);
 }
 
 static void start_match(struct daemon *d)
 {
 	d->times.t_match_start = now_ns();
 	cl_match_result_finish(&d->match_result);
-	atomic_store(&d->match_done, false);
 	set_state(d, ST_MATCH);
-	int rc = pthread_create(&d->match_thread, NULL, match_worker, d);
-	if (rc != 0) {
-		alarm_now(d, "cannot start the matcher thread: %s", strerror(rc));
+	if (d->match_running) { /* an update is still on the worker: cut it short, then finish */
+		cl_match_scan_cancel(d->scan);
+		d->finish_pending = true;
 		return;
 	}
-	d->match_running = true;
+	match_launch(d, MATCH_FINISH);
 }
 
 /* The detections as the planner needs them: footprints and heights from each model's mesh. */
@@ -272,6 +354,18 @@ void cycle_match_done(struct daemon *d)
 		return;
 	pthread_join(d->match_thread, NULL);
 	d->match_running = false;
+	if (d->match_job == MATCH_UPDATE) {
+		d->updates++;
+		if (d->match_rc > 0)
+			d->early_clusters += d->match_rc;
+		else if (d->match_rc < 0)
+			cl_warn("matching during the sweep: %s", cl_err_msg()); /* the finish matches it all */
+		if (d->finish_pending) {
+			d->finish_pending = false;
+			match_launch(d, MATCH_FINISH);
+		}
+		return;
+	}
 	d->times.t_match_end = now_ns();
 	d->times.match_ms = (double)(d->times.t_match_end - d->times.t_match_start) / 1e6;
 	if (d->match_rc < 0) {
@@ -287,10 +381,13 @@ void cycle_match_done(struct daemon *d)
 						      "rms_mm", det->rms_mm, "coverage", det->coverage, "confidence",
 						      det->confidence, "ambiguous", det->ambiguous));
 	}
-	cl_info("cycle %llu: %zu detections, %d unknown clusters, matched in %.1f ms", (unsigned long long)d->cycle,
-		d->match_result.n_detections, d->match_result.unknown_clusters, d->times.match_ms);
-	jrec(d, "detections", json_pack("{s:o, s:i, s:f}", "list", list, "unknown_clusters",
-					 d->match_result.unknown_clusters, "match_ms", d->times.match_ms));
+	cl_info("cycle %llu: %zu detections, %d unknown clusters, matched in %.1f ms after the sweep (%d of %d clusters "
+		"during it, in %d looks)", (unsigned long long)d->cycle, d->match_result.n_detections,
+		d->match_result.unknown_clusters, d->times.match_ms, d->match_result.clusters_reused,
+		d->match_result.n_clusters, d->updates);
+	jrec(d, "detections", json_pack("{s:o, s:i, s:f, s:i, s:i}", "list", list, "unknown_clusters",
+					 d->match_result.unknown_clusters, "match_ms", d->times.match_ms, "clusters",
+					 d->match_result.n_clusters, "clusters_during_sweep", d->match_result.clusters_reused));
 	set_state(d, ST_NEXT_STEP);
 }
 
@@ -306,6 +403,8 @@ static void begin_move(struct daemon *d, int index)
 		if (!d->times.t_first_target) {
 			d->times.t_first_target = now_ns();
 			d->times.latency_ms = d->times.t_sweep_end ? (double)(d->times.t_first_target - d->times.t_sweep_end) / 1e6 : -1;
+			d->times.settle_ms = (double)(d->times.t_match_start - d->times.t_sweep_end) / 1e6;
+			d->times.plan_ms = (double)(d->times.t_first_target - d->times.t_match_end) / 1e6;
 		}
 		send_move(d, linear ? CL_CMD_MOVE_LINEAR : CL_CMD_MOVE_TO, &d->plan.T_W_T[index], NULL,
 			  linear ? d->approach_speed : d->move_speed);
@@ -616,6 +715,7 @@ void cycle_tick(struct daemon *d)
 		break;
 	case ST_SCAN_SWEEP:
 		drain_ring(d);
+		match_update_maybe(d, now);
 		if ((mp = move_progress(d)) == 0)
 			break;
 		if (mp < 0)
@@ -730,11 +830,12 @@ void cycle_tick(struct daemon *d)
 				  (unsigned long long)d->cycle, placed, skipped, sweep_ms,
 				  (double)atomic_load(&d->acq.c.extract_ns) / 1e6 - t->extract_ms, t->match_ms,
 				  (double)t->robot_ns / 1e6, latency_ms, (double)(t->t_end - t->t_begin) / 1e6);
-			jrec(d, "cycle_end", json_pack("{s:s, s:i, s:i, s:f, s:f, s:f, s:f, s:f, s:f}", "outcome", "done", "placed",
-						       placed, "skipped", skipped, "sweep_ms", sweep_ms, "extract_ms",
+			jrec(d, "cycle_end", json_pack("{s:s, s:i, s:i, s:f, s:f, s:f, s:f, s:f, s:f, s:f, s:f}", "outcome", "done",
+						       "placed", placed, "skipped", skipped, "sweep_ms", sweep_ms, "extract_ms",
 						       (double)atomic_load(&d->acq.c.extract_ns) / 1e6 - t->extract_ms, "match_ms",
 						       t->match_ms, "robot_ms", (double)t->robot_ns / 1e6, "latency_ms", latency_ms,
-						       "total_ms", (double)(t->t_end - t->t_begin) / 1e6));
+						       "settle_ms", t->t_first_target ? t->settle_ms : -1.0, "plan_ms",
+						       t->t_first_target ? t->plan_ms : -1.0, "total_ms", (double)(t->t_end - t->t_begin) / 1e6));
 		}
 		d->cycle_open = false;
 		d->cycles_done++;

@@ -110,6 +110,7 @@ struct cycle_times {
 	int64_t t_begin, t_sweep_start, t_sweep_end, t_match_start, t_match_end, t_first_target, t_end;
 	double latency_ms; /* from the end of the sweep whose scan planned the first target to that target (set
 			    * with t_first_target; -1 when no sweep had ended); a later rescan moves t_sweep_end, not this */
+	double settle_ms, plan_ms; /* its parts: sweep end to match start, match end to that target */
 	int64_t last_profile_ns; /* the newest profile taken into the cloud (its frame's time) */
 	int64_t robot_ns; /* time robot motions took */
 	double extract_ms, match_ms; /* extract_ms: the acquisition's running total when the cycle began */
@@ -172,12 +173,24 @@ struct daemon {
 	int64_t move_sent_ns;
 	/* the cloud of the current scan */
 	cl_cloud cloud;
-	/* matching, on a worker thread */
+	/* matching, on a worker thread: during the sweep the clusters the laser has left behind (MATCH_UPDATE, on a
+	 * copy of the cloud so far), after it the whole cloud (MATCH_FINISH), reusing those */
 	pthread_t match_thread;
 	atomic_bool match_done;
 	bool match_running;
+	enum { MATCH_UPDATE, MATCH_FINISH } match_job;
+	bool finish_pending; /* the sweep ended while an update ran: the finish starts when it is done */
 	int match_rc;
 	cl_match_result match_result;
+	bool match_during_sweep;  /* daemon.match_during_sweep */
+	cl_match_scan *scan;      /* for `scan_for`; NULL when not matching during the sweep */
+	const cl_match *scan_for;
+	cl_cloud snap;            /* the update's copy of the cloud */
+	double snap_ahead[4];     /* its newest profile's laser plane, positive ahead */
+	cl_plane last_plane;      /* the newest profile's, and whether there is one */
+	bool have_plane;
+	int64_t last_update_ns;
+	int updates, early_clusters; /* this scan's updates, and the clusters they matched */
 	cl_plan_part parts[MAX_PARTS];
 	int n_parts;
 	uint8_t taken[MAX_PARTS];
@@ -206,6 +219,8 @@ int cycle_init(struct daemon *d, const cl_journal_state *js);
 void cycle_tick(struct daemon *d);
 /* The match worker finished (called on the loop thread). */
 void cycle_match_done(struct daemon *d);
+/* Wait for the match worker (cancelling an update) and forget a scan matched during its sweep. */
+void cycle_match_stop(struct daemon *d);
 /* Reload models and recipe between cycles; keeps the old ones on failure. */
 int daemon_reload(struct daemon *d);
 int daemon_load_recipe(struct daemon *d, cl_recipe **recipe, cl_match **matcher, cl_mesh **meshes);

@@ -99,6 +99,9 @@ int daemon_reload(struct daemon *d)
 			json_decref(why);
 		}
 	} else {
+		cycle_match_stop(d); /* between cycles nothing runs; a scan session belongs to the old matcher */
+		cl_match_scan_destroy(d->scan);
+		d->scan = NULL;
 		daemon_free_models(d->recipe, d->matcher, d->meshes);
 		d->recipe = r;
 		d->matcher = m;
@@ -116,7 +119,7 @@ static int load_settings(struct daemon *d)
 	static const char *const known[] = { "recipe", "journal", "cycles", "poll_ms", "settle_ms", "vacuum_timeout_ms",
 					      "motion_timeout_ms", "move_speed_mm_s", "approach_speed_mm_s", "ring_slots",
 					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", "ctl_socket", "pose_time", "camera_between_scans",
-					      "ctl_group", NULL };
+					      "ctl_group", "match_during_sweep", NULL };
 	int rc;
 	if ((rc = cl_config_check_keys(d->cfg, "daemon", known)) < 0)
 		return rc;
@@ -178,6 +181,10 @@ static int load_settings(struct daemon *d)
 	if ((rc = cl_config_enum(d->cfg, "daemon.camera_between_scans", between, 0, &keep_streaming)) < 0)
 		return rc;
 	d->acq.stop_between_scans = keep_streaming == 0;
+	/* the clusters the laser has left behind are matched while it sweeps (cl_match_scan): what is left after
+	 * it is the last clusters, not the whole pallet */
+	if ((rc = cl_config_bool(d->cfg, "daemon.match_during_sweep", true, &d->match_during_sweep)) < 0)
+		return rc;
 	const char *scan_dir;
 	if ((rc = cl_config_string(d->cfg, "daemon.scan_dir", "", &scan_dir)) < 0)
 		return rc;
@@ -427,8 +434,8 @@ int main(int argc, char **argv)
 	/* safe state on the way out */
 	cl_notice("stopping: %llu cycles, %llu parts placed, %llu skipped, %llu alarms", (unsigned long long)d->cycles_done,
 		  (unsigned long long)d->parts_placed, (unsigned long long)d->parts_skipped, (unsigned long long)d->alarms);
-	if (d->match_running)
-		pthread_join(d->match_thread, NULL);
+	cycle_match_stop(d);
+	cl_match_scan_destroy(d->scan);
 	atomic_store(&d->acq.scanning, false);
 	cl_cell_io_set_output(d->io, CL_OUT_LASER, false);
 	cl_cell_io_set_output(d->io, CL_OUT_CONVEYOR, false);
@@ -440,6 +447,7 @@ int main(int argc, char **argv)
 	cl_cell_io_close(d->io);
 	cl_match_result_finish(&d->match_result);
 	cl_cloud_finish(&d->cloud);
+	cl_cloud_finish(&d->snap);
 	cl_ringbuf_destroy(d->ring);
 	cl_undistort_map_destroy(umap);
 	cl_clocksync_destroy(d->robot_clock);

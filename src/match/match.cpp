@@ -12,6 +12,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <new>
+#include <numeric>
 #include <thread>
 
 using namespace clm;
@@ -289,32 +290,38 @@ void cl_match_result_finish(cl_match_result *r)
 	memset(r, 0, sizeof *r);
 }
 
-static int run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
+/* Match the clusters `todo` of s into res[ci], on `threads` workers; stops taking clusters once *cancel. */
+static void match_clusters(const Matcher &mt, const Scene &s, const std::vector<int> &todo,
+			   std::vector<ClusterResult> &res, int threads, const std::atomic<bool> *cancel)
 {
-	const Matcher &mt = m->mt;
-	Scene s;
-	int rc = scene_build(s, mt.p, cloud);
-	if (rc < 0)
-		return rc;
-	int nc = (int)s.clusters.size();
-	std::vector<ClusterResult> res(nc);
+	int nt_todo = (int)todo.size();
 	std::atomic<int> next(0);
 	auto worker = [&]() {
 		for (;;) {
-			int ci = next.fetch_add(1);
-			if (ci >= nc)
+			if (cancel && cancel->load())
 				break;
-			match_cluster(mt, s, ci, &res[ci]);
+			int k = next.fetch_add(1);
+			if (k >= nt_todo)
+				break;
+			match_cluster(mt, s, todo[k], &res[todo[k]]);
+			res[todo[k]].done = true;
 		}
 	};
-	int nt = std::max(1, std::min(mt.p.threads, nc));
+	int nt = std::max(1, std::min(threads, nt_todo));
 	std::vector<std::thread> th;
 	for (int i = 1; i < nt; i++)
 		th.emplace_back(worker);
 	worker();
 	for (std::thread &t : th)
 		t.join();
-	/* merge: one detection for a part found in two clusters (the one with more inliers) */
+}
+
+/* The clusters' results into one answer: split parts merged, interpenetrating fits resolved, unknowns counted. */
+static int merge_results(const Matcher &mt, const Scene &s, const std::vector<ClusterResult> &res,
+			 cl_match_result *out)
+{
+	int nc = (int)s.clusters.size();
+	/* one detection for a part found in two clusters (the one with more inliers) */
 	std::vector<cl_detection> dets;
 	for (const ClusterResult &r : res)
 		for (const cl_detection &d : r.dets)
@@ -401,6 +408,20 @@ static int run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
 	return 0;
 }
 
+static int run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
+{
+	const Matcher &mt = m->mt;
+	Scene s;
+	int rc = scene_build(s, mt.p, cloud);
+	if (rc < 0)
+		return rc;
+	std::vector<int> todo(s.clusters.size());
+	std::iota(todo.begin(), todo.end(), 0);
+	std::vector<ClusterResult> res(todo.size());
+	match_clusters(mt, s, todo, res, mt.p.threads, nullptr);
+	return merge_results(mt, s, res, out);
+}
+
 int cl_match_run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
 {
 	if (!out)
@@ -416,6 +437,235 @@ int cl_match_run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
 	int rc;
 	try {
 		rc = run(m, cloud, out);
+	} catch (const std::bad_alloc &) {
+		rc = cl_errorf(-ENOMEM, "match: out of memory");
+	}
+	if (rc < 0) {
+		cl_match_result_finish(out);
+		return rc;
+	}
+	out->time_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+	return 0;
+}
+
+/* ---- matching a scan while it is taken ---- */
+
+/* A cluster matched during the scan, known by its voxels (sorted keys: the same in every build of the cloud). */
+struct ScanCluster {
+	uint64_t hash = 0;
+	std::vector<uint64_t> keys;
+	ClusterResult res;                          /* leftovers emptied: kept as keys below */
+	std::vector<std::vector<uint64_t>> leftover_keys;
+};
+
+struct cl_match_scan {
+	cl_match *m = nullptr;
+	OutlierRef ref;
+	std::vector<ScanCluster> done;
+	std::atomic<bool> cancel{ false };
+};
+
+static uint64_t cluster_keys(const Scene &s, const std::vector<int32_t> &vox, std::vector<uint64_t> &keys)
+{
+	keys.clear();
+	for (int32_t v : vox)
+		keys.push_back(vox_key(s.vix[3 * (size_t)v], s.vix[3 * (size_t)v + 1], s.vix[3 * (size_t)v + 2]));
+	std::sort(keys.begin(), keys.end());
+	uint64_t h = 1469598103934665603ULL; /* FNV-1a over the keys */
+	for (uint64_t k : keys)
+		h = (h ^ k) * 1099511628211ULL;
+	return h;
+}
+
+static const ScanCluster *find_done(const cl_match_scan *sc, uint64_t h, const std::vector<uint64_t> &keys)
+{
+	for (const ScanCluster &c : sc->done)
+		if (c.hash == h && c.keys == keys)
+			return &c;
+	return nullptr;
+}
+
+/* Can no later profile add a point within the cluster's reach? Its box grown by the margin, from the pallet up
+ * to the tallest model's height, wholly behind the plane. */
+static bool cluster_complete(const Matcher &mt, const Scene &s, const std::vector<int32_t> &vox, const double a[4])
+{
+	double lo[3] = { 1e300, 1e300, 1e300 }, hi[3] = { -1e300, -1e300, -1e300 };
+	for (int32_t v : vox)
+		for (int d = 0; d < 3; d++) {
+			lo[d] = std::min(lo[d], (double)s.vc[3 * (size_t)v + d]);
+			hi[d] = std::max(hi[d], (double)s.vc[3 * (size_t)v + d]);
+		}
+	double rad = mt.p.cluster_radius_mm > 0 ? mt.p.cluster_radius_mm : 1.5 * s.voxel;
+	double margin = 10 + rad + s.voxel, top = 0;
+	for (const Model &m : mt.models) {
+		if (m.faces.empty())
+			top = std::max(top, 2 * m.radius);
+		for (const RestFace &f : m.faces)
+			top = std::max(top, f.height);
+	}
+	lo[2] = std::min(lo[2], 0.0);
+	hi[2] = std::max(hi[2], top);
+	for (int d = 0; d < 3; d++) {
+		lo[d] -= margin;
+		hi[d] += margin;
+	}
+	for (int c = 0; c < 8; c++) {
+		double x = c & 1 ? hi[0] : lo[0], y = c & 2 ? hi[1] : lo[1], z = c & 4 ? hi[2] : lo[2];
+		if (!(a[0] * x + a[1] * y + a[2] * z + a[3] < 0))
+			return false;
+	}
+	return true;
+}
+
+int cl_match_scan_create(cl_match *m, cl_match_scan **out)
+{
+	if (!out)
+		return cl_errorf(-CL_EINVAL, "match: scan: NULL out");
+	*out = nullptr;
+	if (!m)
+		return cl_errorf(-CL_EINVAL, "match: scan: NULL matcher");
+	cl_match_scan *sc = new (std::nothrow) cl_match_scan;
+	if (!sc)
+		return cl_errorf(-ENOMEM, "match: scan: out of memory");
+	sc->m = m;
+	*out = sc;
+	return 0;
+}
+
+void cl_match_scan_destroy(cl_match_scan *sc)
+{
+	delete sc;
+}
+
+void cl_match_scan_reset(cl_match_scan *sc)
+{
+	if (!sc)
+		return;
+	sc->ref = OutlierRef();
+	sc->done.clear();
+	sc->cancel = false;
+}
+
+void cl_match_scan_cancel(cl_match_scan *sc)
+{
+	if (sc)
+		sc->cancel = true;
+}
+
+static int scan_update(cl_match_scan *sc, const cl_cloud *cloud, const double a[4])
+{
+	const Matcher &mt = sc->m->mt;
+	Scene s;
+	OutlierRef ref = sc->ref;
+	int rc = scene_build(s, mt.p, cloud, &ref);
+	if (rc < 0)
+		return rc;
+	/* the references, once a few parts' worth of surface is in (a plate's top is ~2400 voxels) */
+	if (!sc->ref.set) {
+		if (ref.voxels < 2000)
+			return 0;
+		ref.set = true;
+		sc->ref = ref;
+	}
+	std::vector<int> todo;
+	std::vector<uint64_t> keys;
+	for (int ci = 0; ci < (int)s.clusters.size(); ci++)
+		if (cluster_complete(mt, s, s.clusters[ci], a) && !find_done(sc, cluster_keys(s, s.clusters[ci], keys), keys))
+			todo.push_back(ci);
+	std::vector<ClusterResult> res(s.clusters.size());
+	match_clusters(mt, s, todo, res, 1, &sc->cancel);
+	int matched = 0;
+	for (int ci : todo) {
+		if (!res[ci].done)
+			continue;
+		ScanCluster c;
+		c.hash = cluster_keys(s, s.clusters[ci], c.keys);
+		for (const auto &lv : res[ci].leftovers) {
+			std::vector<uint64_t> k;
+			for (int32_t v : lv)
+				k.push_back(vox_key(s.vix[3 * (size_t)v], s.vix[3 * (size_t)v + 1], s.vix[3 * (size_t)v + 2]));
+			c.leftover_keys.push_back(std::move(k));
+		}
+		res[ci].leftovers.clear();
+		c.res = std::move(res[ci]);
+		sc->done.push_back(std::move(c));
+		matched++;
+	}
+	return matched;
+}
+
+int cl_match_scan_update(cl_match_scan *sc, const cl_cloud *cloud, const double ahead[4])
+{
+	if (!sc || !cloud || !ahead)
+		return cl_errorf(-CL_EINVAL, "match: scan update: NULL argument");
+	if (sc->m->mt.models.empty())
+		return cl_errorf(-CL_ESTATE, "match: no models loaded");
+	if (cloud->n > 0 && !cloud->xyz)
+		return cl_errorf(-CL_EINVAL, "match: cloud of %zu points has no coordinates", cloud->n);
+	if (!std::isfinite(ahead[0] + ahead[1] + ahead[2] + ahead[3]))
+		return cl_errorf(-CL_EINVAL, "match: scan update: the plane ahead is not finite");
+	if (sc->m->mt.p.pallet_fit_plane || sc->cancel)
+		return 0;
+	try {
+		return scan_update(sc, cloud, ahead);
+	} catch (const std::bad_alloc &) {
+		return cl_errorf(-ENOMEM, "match: scan update: out of memory");
+	}
+}
+
+static int scan_finish(cl_match_scan *sc, const cl_cloud *cloud, cl_match_result *out)
+{
+	const Matcher &mt = sc->m->mt;
+	Scene s;
+	OutlierRef ref = sc->ref;
+	int rc = scene_build(s, mt.p, cloud, sc->ref.set ? &ref : nullptr);
+	if (rc < 0)
+		return rc;
+	int nc = (int)s.clusters.size(), reused = 0;
+	std::vector<ClusterResult> res(nc);
+	std::vector<int> todo;
+	std::vector<uint64_t> keys;
+	for (int ci = 0; ci < nc; ci++) {
+		const ScanCluster *c = sc->ref.set ? find_done(sc, cluster_keys(s, s.clusters[ci], keys), keys) : nullptr;
+		if (!c) {
+			todo.push_back(ci);
+			continue;
+		}
+		res[ci] = c->res;
+		for (cl_detection &d : res[ci].dets)
+			d.cluster = ci;
+		for (const auto &lk : c->leftover_keys) {
+			std::vector<int32_t> lv;
+			for (uint64_t k : lk) {
+				int32_t v = s.hash.find(k);
+				if (v >= 0)
+					lv.push_back(v);
+			}
+			res[ci].leftovers.push_back(std::move(lv));
+		}
+		reused++;
+	}
+	match_clusters(mt, s, todo, res, mt.p.threads, nullptr);
+	rc = merge_results(mt, s, res, out);
+	out->clusters_reused = reused;
+	return rc;
+}
+
+int cl_match_scan_finish(cl_match_scan *sc, const cl_cloud *cloud, cl_match_result *out)
+{
+	if (!out)
+		return cl_errorf(-CL_EINVAL, "match: NULL result");
+	memset(out, 0, sizeof *out);
+	if (!sc || !cloud)
+		return cl_errorf(-CL_EINVAL, "match: scan finish: NULL argument");
+	if (sc->m->mt.models.empty())
+		return cl_errorf(-CL_ESTATE, "match: no models loaded");
+	if (cloud->n > 0 && !cloud->xyz)
+		return cl_errorf(-CL_EINVAL, "match: cloud of %zu points has no coordinates", cloud->n);
+	auto t0 = std::chrono::steady_clock::now();
+	int rc;
+	try {
+		rc = scan_finish(sc, cloud, out);
 	} catch (const std::bad_alloc &) {
 		rc = cl_errorf(-ENOMEM, "match: out of memory");
 	}

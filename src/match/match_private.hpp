@@ -226,7 +226,17 @@ struct Scene {
 	}
 };
 
-int scene_build(Scene &s, const cl_match_params &p, const cl_cloud *cloud);
+/* The outlier test's references (point-weighted medians of a voxel's 3x3x3 block and own point counts). A scan
+ * matched while it is taken fixes them once enough of it is in, so that a cluster's voxels come out the same
+ * in every later build of the growing cloud. */
+struct OutlierRef {
+	bool set = false;
+	double block = 0, count = 0;
+	size_t voxels = 0; /* voxels of the build that measured them */
+};
+
+/* ref: NULL, or used when set, else filled with this build's values. */
+int scene_build(Scene &s, const cl_match_params &p, const cl_cloud *cloud, OutlierRef *ref = nullptr);
 
 /* ICP (point-to-plane, Tukey-weighted, trimmed at a distance that shrinks from dmax0 to dmax1 over the
  * iterations) of points (Q, 3 floats each, every `step`-th of n) to the model; T is T_Q_M, updated in place.
@@ -255,6 +265,7 @@ struct ViewCheck {
 void view_check(const Model &m, const Scene &s, const Pose &T, ViewCheck *out);
 
 struct ClusterResult {
+	bool done = false; /* match_cluster ran on it */
 	std::vector<cl_detection> dets;
 	std::vector<double> scores;                  /* of each detection, for merging */
 	std::vector<std::vector<int32_t>> leftovers; /* unexplained components (voxel ids) */

@@ -86,7 +86,7 @@ static int uf_find(std::vector<int32_t> &p, int32_t i)
 	return i;
 }
 
-int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud)
+int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, OutlierRef *ref)
 {
 	const double vox = prm.voxel_mm, inv = 1.0 / vox, eps = prm.pallet_eps_mm;
 	s.voxel = vox;
@@ -205,7 +205,19 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud)
 		}
 		return 0.0;
 	};
-	double med = nv ? weighted_median(block) : 0, medc = nv ? weighted_median(cnt) : 0;
+	double med, medc;
+	if (ref && ref->set) {
+		med = ref->block;
+		medc = ref->count;
+	} else {
+		med = nv ? weighted_median(block) : 0;
+		medc = nv ? weighted_median(cnt) : 0;
+		if (ref) {
+			ref->block = med;
+			ref->count = medc;
+			ref->voxels = nv;
+		}
+	}
 	const double bmin = std::max(3.0, prm.outlier_ratio * med), cmin = prm.outlier_ratio * medc;
 	s.vcluster.assign(nv, -1);
 	std::vector<int32_t> parent(nv);
