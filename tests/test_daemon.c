@@ -31,6 +31,7 @@ struct cell {
 	char dir[128];
 	char sim_sock[100], ctl_sock[100], journal[200], report[200], truth[200], recipe[200];
 	const char *scene; /* the first pallet (cellsim --scene); NULL: tests/data/scene_three.json */
+	const char *sim_can_fd; /* cellsim --can-fd (its end of a socketpair); NULL: no CAN stream */
 	int port;
 	struct test_proc sim, daemon;
 };
@@ -109,6 +110,10 @@ static void start_sim(struct cell *c, int seed, const char *fault)
 	if (fault) {
 		args[n++] = "--fault";
 		args[n++] = fault;
+	}
+	if (c->sim_can_fd) {
+		args[n++] = "--can-fd";
+		args[n++] = c->sim_can_fd;
 	}
 	args[n] = NULL;
 	assert_int_equal(test_proc_start(&c->sim, c->dir, "cellsim", args), 0);
@@ -311,6 +316,45 @@ static void full_cycle_places_within_tolerance(void **state)
 	fprintf(stderr, "full cycle: %d of %d clusters matched during the sweep\n", jm.during, jm.clusters);
 	assert_true(jm.during >= 1 && jm.during < jm.clusters);
 	assert_int_equal(events(r, "drop"), 0);
+	assert_true(json_number_value(json_object_get(sum, "place_err_mm_max")) < 1.0);
+	assert_true(json_number_value(json_object_get(sum, "place_err_deg_max")) < 2.5);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
+/* The sweep's poses from the CAN position stream (daemon.pose_source = "can", docs/can.md) instead of the Modbus
+ * poll: cellsim sends the flange's position along the sweep line at 1 kHz on its end of a socketpair, the daemon
+ * reads the other through the CAN driver's datagram seam (can.interface = "fd:N"; this kernel has no AF_CAN).
+ * Without those positions no frame has a pose and the scan is empty: a placed cycle proves they were used. */
+static void can_pose_source_full_cycle(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	static struct cell c;
+	cell_init(&c, "can");
+	int sv[2];
+	assert_int_equal(socketpair(AF_UNIX, SOCK_SEQPACKET, 0, sv), 0);
+	static char sim_fd[16], iface_o[64];
+	snprintf(sim_fd, sizeof sim_fd, "%d", sv[0]);
+	snprintf(iface_o, sizeof iface_o, "can.interface=fd:%d", sv[1]);
+	c.sim_can_fd = sim_fd;
+	start_sim(&c, 11, NULL);
+	const char *extra[] = { "-o", "daemon.pose_source=can", "-o", iface_o, NULL };
+	start_daemon(&c, 1, extra);
+	close(sv[0]);
+	close(sv[1]);
+	assert_int_equal(daemon_wait(&c, 90000), 0);
+	json_t *r = stop_sim_report(&c);
+	json_t *sum = json_object_get(r, "summary");
+	int placed_ok = 0;
+	journal_count(&c, "placed", &placed_ok);
+	fprintf(stderr, "CAN poses: %d placed, place error max %.3f mm / %.3f deg\n", placed_ok,
+		json_number_value(json_object_get(sum, "place_err_mm_max")),
+		json_number_value(json_object_get(sum, "place_err_deg_max")));
+	assert_true(test_count_lines(c.daemon.err_path, "poses from the CAN position stream on fd:") == 1);
+	assert_int_equal(journal_count(&c, "skipped", NULL), 0);
+	assert_int_equal((int)json_integer_value(json_object_get(sum, "placed")), 3);
+	assert_int_equal(placed_ok, 3);
 	assert_true(json_number_value(json_object_get(sum, "place_err_mm_max")) < 1.0);
 	assert_true(json_number_value(json_object_get(sum, "place_err_deg_max")) < 2.5);
 	assert_no_double_place(r);
@@ -584,6 +628,7 @@ int main(void)
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test_teardown(full_cycle_places_within_tolerance, teardown),
 		cmocka_unit_test_teardown(missed_pick_rescans_and_picks_where_it_lies, teardown),
+		cmocka_unit_test_teardown(can_pose_source_full_cycle, teardown),
 		cmocka_unit_test_teardown(camera_power_cycled_between_scans, teardown),
 		cmocka_unit_test_teardown(missing_part_looked_for_once_then_skipped, teardown),
 		cmocka_unit_test_teardown(modbus_dropped_mid_cycle_resumes, teardown),

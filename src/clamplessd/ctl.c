@@ -309,6 +309,7 @@ static void ms_step(struct ctl *c)
 		atomic_store(&d->acq.scanning, true);
 		{
 			cl_tf a = cycle_sweep_pose(d, d->sweep_start), b = cycle_sweep_pose(d, d->sweep_end);
+			cycle_sweep_line(d, &a, &b);
 			if (ms_send(c, CL_CMD_SWEEP, &a, &b, d->sweep_speed) < 0)
 				return;
 		}

@@ -551,8 +551,20 @@ static void send_reset(struct daemon *d)
 
 /* ---- the tick ---- */
 
+void cycle_sweep_line(struct daemon *d, const cl_tf *a, const cl_tf *b)
+{
+	if (!d->pose_can)
+		return;
+	struct cl_pose_line line;
+	if (cl_pose_line_init(&line, a, b, d->can_scale_mm, 0) < 0 || cl_pose_source_set_line(d->pose_can, &line) < 0)
+		cl_warn("CAN pose source: sweep line: %s", cl_err_msg());
+	cl_posesync_reset(d->poses); /* positions on the old line must not bridge into the new one */
+}
+
 static void feed_pose(struct daemon *d)
 {
+	if (d->pose_can)
+		return; /* the CAN stream feeds the poses (main.c: on_can) */
 	/* The pose was sampled within the request's round trip: its middle is the sample's time when the robot
 	 * samples on request (daemon.pose_time = "arrival"). A controller that publishes poses on its own cycle
 	 * stamps them with its millisecond clock ("robot_clock"): that clock, unwrapped to 64 bits, is mapped onto
@@ -709,6 +721,7 @@ void cycle_tick(struct daemon *d)
 		d->times.camera_errors_at_start = atomic_load(&d->acq.c.camera_errors);
 		{
 			cl_tf a = cycle_sweep_pose(d, d->sweep_start), b = cycle_sweep_pose(d, d->sweep_end);
+			cycle_sweep_line(d, &a, &b);
 			set_state(d, ST_SCAN_SWEEP);
 			send_move(d, CL_CMD_SWEEP, &a, &b, d->sweep_speed);
 		}

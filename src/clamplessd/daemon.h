@@ -5,6 +5,7 @@
 #define CLAMPLESSD_DAEMON_H
 
 #include "clampless/camera.h"
+#include "clampless/can.h"
 #include "clampless/camera_model.h"
 #include "clampless/cell.h"
 #include "clampless/cell_io.h"
@@ -15,6 +16,7 @@
 #include "clampless/match.h"
 #include "clampless/mesh.h"
 #include "clampless/planner.h"
+#include "clampless/pose_source.h"
 #include "clampless/posesync.h"
 #include "clampless/recipe.h"
 #include "clampless/ringbuf.h"
@@ -105,6 +107,8 @@ const char *cycle_state_name(enum cycle_state s);
 struct daemon;
 /* The flange over the pallet at (x, y) in P, sweep height, axis down, turned by the sweep's yaw: T_W_T. */
 cl_tf cycle_sweep_pose(const struct daemon *d, const double xy[2]);
+/* A sweep from flange pose a to b is about to start: the CAN pose source maps its positions onto that line. */
+void cycle_sweep_line(struct daemon *d, const cl_tf *a, const cl_tf *b);
 
 struct cycle_times {
 	int64_t t_begin, t_sweep_start, t_sweep_end, t_match_start, t_match_end, t_first_target, t_end;
@@ -138,6 +142,12 @@ struct daemon {
 	cl_laserline_params line;
 	cl_match_params match_params;
 	cl_posesync *poses;
+	/* daemon.pose_source = "can": the sweep's poses come from the CAN position stream (docs/can.md), not the
+	 * Modbus poll; pose_can is NULL otherwise */
+	cl_can *can;
+	cl_pose_source *pose_can;
+	double can_scale_mm;
+	uint64_t can_feed_errors;
 	cl_clocksync *robot_clock;
 	bool pose_time_robot_clock; /* daemon.pose_time: stamp poses by the robot's clock, not their arrival */
 	uint32_t robot_ms_last;

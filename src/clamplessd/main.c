@@ -119,7 +119,7 @@ static int load_settings(struct daemon *d)
 	static const char *const known[] = { "recipe", "journal", "cycles", "poll_ms", "settle_ms", "vacuum_timeout_ms",
 					      "motion_timeout_ms", "move_speed_mm_s", "approach_speed_mm_s", "ring_slots",
 					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", "ctl_socket", "pose_time", "camera_between_scans",
-					      "ctl_group", "match_during_sweep", NULL };
+					      "ctl_group", "match_during_sweep", "pose_source", NULL };
 	int rc;
 	if ((rc = cl_config_check_keys(d->cfg, "daemon", known)) < 0)
 		return rc;
@@ -264,6 +264,45 @@ static void on_cell_fd_change(cl_cell_io *io, int old_fd, int new_fd, void *user
 		cl_evloop_add_fd(d->loop, new_fd, EPOLLRDHUP, on_cell_fd, d);
 }
 
+/* The CAN position stream: what arrived goes into the pose history (a bus-off or a socket error resets it). */
+static void on_can(cl_evloop *loop, int fd, uint32_t events, void *user)
+{
+	(void)loop;
+	(void)fd;
+	(void)events;
+	struct daemon *d = user;
+	if (cl_pose_source_feed(d->pose_can, d->poses) < 0 && d->can_feed_errors++ % 1000 == 0)
+		cl_warn("CAN pose source: %s (%llu errors)", cl_err_msg(), (unsigned long long)d->can_feed_errors);
+}
+
+/* daemon.pose_source = "can": the `can` section's interface, or "fd:N", a datagram socket inherited from the
+ * parent carrying one struct can_frame a message (the simulated cell and its tests; docs/can.md). */
+static int open_can(struct daemon *d)
+{
+	struct cl_can_params p;
+	cl_can_params_default(&p);
+	int rc = cl_can_params_from_config(d->cfg, "can", &p);
+	if (rc < 0)
+		return rc;
+	if (!strncmp(p.ifname, "fd:", 3)) {
+		char *end;
+		long fd = strtol(p.ifname + 3, &end, 10);
+		if (*end || end == p.ifname + 3 || fd < 0 || fd > 65535)
+			return cl_errorf(-CL_EINVAL, "can.interface = \"%s\": expected an interface name or fd:N", p.ifname);
+		rc = cl_can_open_fd((int)fd, &p, &d->can);
+	} else {
+		rc = cl_can_open(&p, &d->can);
+	}
+	if (rc < 0)
+		return rc;
+	d->can_scale_mm = p.position_scale_mm;
+	if ((rc = cl_pose_source_open_can(d->can, NULL, &d->pose_can)) < 0 ||
+	    (rc = cl_evloop_add_fd(d->loop, cl_can_fd(d->can), EPOLLIN, on_can, d)) < 0)
+		return rc;
+	cl_notice("poses from the CAN position stream on %s", p.ifname);
+	return 0;
+}
+
 /* ---- main ---- */
 
 int main(int argc, char **argv)
@@ -388,6 +427,13 @@ int main(int argc, char **argv)
 		return 1;
 	}
 	cl_cell_io_set_fd_callback(d->io, on_cell_fd_change, d);
+	static const char *const pose_sources[] = { "modbus", "can", NULL };
+	int pose_source;
+	if ((rc = cl_config_enum(d->cfg, "daemon.pose_source", pose_sources, 0, &pose_source)) < 0 ||
+	    (pose_source == 1 && (rc = open_can(d)) < 0)) {
+		cl_err("pose source: %s", cl_err_msg());
+		return 1;
+	}
 	if ((rc = cl_camera_open(NULL, d->cfg, "camera", &d->acq.cam)) < 0) {
 		cl_err("camera: %s", cl_err_msg());
 		return 1;
@@ -445,6 +491,8 @@ int main(int argc, char **argv)
 	acq_stop(&d->acq);
 	cl_camera_close(d->acq.cam);
 	cl_cell_io_close(d->io);
+	cl_pose_source_close(d->pose_can);
+	cl_can_close(d->can);
 	cl_match_result_finish(&d->match_result);
 	cl_cloud_finish(&d->cloud);
 	cl_cloud_finish(&d->snap);

@@ -28,6 +28,7 @@ static void usage(FILE *f)
 		"  --control PATH    a Unix socket taking fault commands at run time (docs/cellsim.md)\n"
 		"  --fault NAME      switch a fault on from the start: stall, vacuum_loss, camera_stop_mid_sweep, estop\n"
 		"  --no-camera       no GigE Vision camera (Modbus only)\n"
+		"  --can-fd N        send the CAN position stream (docs/can.md) on inherited datagram socket N\n"
 		"  --set KEY=VALUE   override a configuration key (sim.render.noise_sigma=0, sim.laser_always_on=true)\n"
 		"Prints 'cellsim: ready camera=ADDR serial=S modbus=127.0.0.1:PORT ...' when ready; SIGINT/SIGTERM end it.\n");
 }
@@ -42,9 +43,10 @@ int main(int argc, char **argv)
 		{ "fps", required_argument, NULL, 'f' },      { "packet-loss", required_argument, NULL, 'l' },
 		{ "fault", required_argument, NULL, 'F' },    { "no-camera", no_argument, NULL, 'N' },
 		{ "set", required_argument, NULL, 'o' },      { "help", no_argument, NULL, 'h' },
+		{ "can-fd", required_argument, NULL, 'K' },
 		{ 0 } };
 	const char *config = NULL, *scene = NULL, *report = NULL, *control = NULL, *truth = NULL;
-	long long seed = -1, port = -1, parts = -1;
+	long long seed = -1, port = -1, parts = -1, can_fd = -1;
 	double fps = -1, loss = -1;
 	bool no_camera = false;
 	const char *faults[8], *sets[32];
@@ -67,15 +69,15 @@ int main(int argc, char **argv)
 			if (n_faults < 8)
 				faults[n_faults++] = optarg;
 			break;
-		case 'S': case 'p': case 'n':
+		case 'S': case 'p': case 'n': case 'K':
 			errno = 0;
 			long long v = strtoll(optarg, &end, 10);
 			if (errno || *end || v < 0 || (c == 'p' && v > 65535)) {
 				fprintf(stderr, "cellsim: --%s: expected a non-negative integer, got '%s'\n",
-					c == 'S' ? "seed" : c == 'p' ? "modbus-port" : "parts", optarg);
+					c == 'S' ? "seed" : c == 'p' ? "modbus-port" : c == 'K' ? "can-fd" : "parts", optarg);
 				return 2;
 			}
-			*(c == 'S' ? &seed : c == 'p' ? &port : &parts) = v;
+			*(c == 'S' ? &seed : c == 'p' ? &port : c == 'K' ? &can_fd : &parts) = v;
 			break;
 		case 'f': case 'l':
 			*(c == 'f' ? &fps : &loss) = strtod(optarg, &end);
@@ -128,6 +130,7 @@ int main(int argc, char **argv)
 	}
 	if (sim_init(&s, cfg, scene) < 0)
 		goto err_sim;
+	s.can_fd = (int)can_fd;
 	if (fps > 0)
 		s.cfg.fps = fps;
 	if (loss >= 0)

@@ -203,7 +203,8 @@ static void *loop(void *arg)
 			FD_SET(srv.ctl_clients[i], &rd);
 			maxfd = srv.ctl_clients[i] > maxfd ? srv.ctl_clients[i] : maxfd;
 		}
-		struct timeval tv = { 0, TICK_US };
+		/* a CAN position stream runs at 1 kHz while a sweep is the motion */
+		struct timeval tv = { 0, s->can_fd >= 0 && s->mo.code == CL_CMD_SWEEP ? 1000 : TICK_US };
 		int n = select(maxfd + 1, &rd, NULL, NULL, &tv);
 		if (n < 0 && errno != EINTR) {
 			cl_err("cellsim: select: %s", strerror(errno));
@@ -211,6 +212,7 @@ static void *loop(void *arg)
 		}
 		pthread_mutex_lock(&s->lock);
 		sim_update(s, sim_now(s));
+		sim_can_send(s, sim_now(s));
 		int drop = s->faults.drop_modbus_now;
 		s->faults.drop_modbus_now = 0;
 		pthread_mutex_unlock(&s->lock);

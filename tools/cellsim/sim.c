@@ -1,11 +1,13 @@
 /* The simulated cell's state machine: robot motions, gripper, conveyor, faults, truth and report. */
 #include "sim.h"
 
+#include "clampless/can.h"
 #include "clampless/error.h"
 #include "clampless/log.h"
 #include "clampless/match.h"
 
 #include <errno.h>
+#include <sys/socket.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -262,6 +264,7 @@ int sim_init(struct sim *s, const cl_config *cfg, const char *scene_file)
 	pthread_mutex_init(&s->lock, NULL);
 	s->t0_mono = mono_s();
 	s->held = -1;
+	s->can_fd = -1;
 	s->stall_at = -1;
 	s->pallet_left_at = -1;
 	s->release_since = -1;
@@ -344,6 +347,32 @@ cl_tf sim_pose_at(const struct sim *s, double t)
 		}
 	}
 	return s->mo.seg[s->mo.n_seg - 1].b;
+}
+
+void sim_can_send(struct sim *s, double now)
+{
+	if (s->can_fd < 0 || s->mo.code != CL_CMD_SWEEP || s->mo.n_seg < 1 || now - s->can_last_t < 0.001)
+		return;
+	s->can_last_t = now;
+	/* the sweep's line is its last segment (the first, when there are two, is the move to its start) */
+	const cl_tf *a = &s->mo.seg[s->mo.n_seg - 1].a, *b = &s->mo.seg[s->mo.n_seg - 1].b;
+	cl_tf T = sim_pose_at(s, now);
+	double len = 0, pos = 0;
+	for (int k = 0; k < 3; k++)
+		len += (b->t[k] - a->t[k]) * (b->t[k] - a->t[k]);
+	len = sqrt(len);
+	if (len < 1)
+		return;
+	for (int k = 0; k < 3; k++)
+		pos += (T.t[k] - a->t[k]) * (b->t[k] - a->t[k]) / len;
+	struct cl_can_position p = { .pos_um = (int32_t)lround(pos * 1000), .counter = s->can_counter++,
+				     .flags = CL_CAN_POS_VALID | (s->mo.active ? CL_CAN_POS_MOVING : 0) };
+	struct can_frame f;
+	cl_can_encode_position(&f, CL_CAN_ID_POSITION, &p);
+	if (send(s->can_fd, &f, sizeof f, MSG_DONTWAIT | MSG_NOSIGNAL) < 0)
+		s->can_send_errors++;
+	else
+		s->can_sent++;
 }
 
 static double move_time(const struct sim *s, const cl_tf *a, const cl_tf *b, double speed)

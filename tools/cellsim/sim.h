@@ -131,6 +131,13 @@ struct sim {
 	struct event *events;
 	int n_events, events_dropped;
 
+	/* the CAN position stream (--can-fd: a datagram socket, one struct can_frame a message; docs/can.md):
+	 * the flange's position along the last SWEEP's line at 1 kHz while that sweep is the robot's motion */
+	int can_fd;
+	uint16_t can_counter;
+	double can_last_t;
+	uint64_t can_sent, can_send_errors;
+
 	/* camera */
 	atomic_int camera_running;
 	atomic_int camera_stop_request;  /* set under lock, acted on outside it */
@@ -149,6 +156,8 @@ int sim_init(struct sim *s, const cl_config *cfg, const char *scene_file);
 void sim_finish(struct sim *s);
 /* Advance time-driven state (motions finishing, vacuum, watchdog, conveyor, faults). Call with lock held. */
 void sim_update(struct sim *s, double now);
+/* Send the position frame due at now (on --can-fd; nothing when none is due). Called under the lock. */
+void sim_can_send(struct sim *s, double now);
 /* The flange pose at sim time t (lock held). */
 cl_tf sim_pose_at(const struct sim *s, double t);
 /* A coil changed (lock held). */
