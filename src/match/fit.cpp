@@ -76,6 +76,9 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 		return 0;
 	c /= (double)nc;
 	const float cx = (float)c[0], cy = (float)c[1], cz = (float)c[2];
+	std::vector<int32_t> hints;
+	if (alpha >= 0 && !m.stri.empty())
+		hints.assign(nc, -1);
 	for (int it = 0; it < iters; it++) {
 		double dmax = iters > 1 ? dmax0 * std::pow(dmax1 / dmax0, (double)it / (iters - 1)) : dmax1;
 		Pose Ti = T.inverse(); /* T_M_Q */
@@ -90,7 +93,7 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 		const float inv2 = (float)(1.0 / (dmax * dmax)), dm = (float)dmax;
 		double H[21] = { 0 }, g[6] = { 0 };
 		used = 0;
-		for (size_t i = 0; i < n; i += step) {
+		for (size_t i = 0, j = 0; i < n; i += step, j++) {
 			const float *p = &pts[3 * i];
 			float qx = R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + t[0];
 			float qy = R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1];
@@ -102,7 +105,7 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 			if (alpha >= 0 && !m.stri.empty()) {
 				/* exact: the closest point on the mesh, the distance gradient as the normal */
 				float qq[3] = { qx, qy, qz }, cpt[3], d;
-				if (!closest_on_mesh(m, qq, cpt, nex, &d))
+				if (!closest_on_mesh(m, qq, cpt, nex, &d, &hints[j]))
 					continue;
 				cr.n = nex;
 				cr.dpl = d;
@@ -715,6 +718,7 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 	std::vector<size_t> qidx;
 	std::vector<int> nn;
 	std::vector<float> nd;
+	std::vector<int32_t> hints(n, -1);
 	for (int it = 0; it < iters; it++) {
 		Pose Ti = T.inverse();
 		double H[21] = { 0 }, g[6] = { 0 };
@@ -738,7 +742,7 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 					continue;
 				d = cr.dpl;
 				memcpy(nm, cr.n, sizeof nm);
-			} else if (!closest_on_mesh(m, qq, cp, nm, &d)) {
+			} else if (!closest_on_mesh(m, qq, cp, nm, &d, &hints[i])) {
 				continue;
 			}
 			if (std::fabs(d) > dmf)

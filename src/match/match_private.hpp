@@ -56,6 +56,11 @@ struct ClosestGrid {
 	float ox = 0, oy = 0, oz = 0, cell = 1, inv = 1;
 	int nx = 0, ny = 0, nz = 0;
 	std::vector<int32_t> idx;
+	bool inside(float x, float y, float z) const
+	{
+		float fx = (x - ox) * inv, fy = (y - oy) * inv, fz = (z - oz) * inv;
+		return fx >= 0 && fy >= 0 && fz >= 0 && fx < nx && fy < ny && fz < nz;
+	}
 	int32_t lookup(float x, float y, float z) const
 	{
 		float fx = (x - ox) * inv, fy = (y - oy) * inv, fz = (z - oz) * inv;
@@ -152,9 +157,9 @@ inline bool corr(const Model &m, float qx, float qy, float qz, Corr *c)
 
 /* The sample nearest to q (model frame): the grid's guess, then a descent over the neighbour graph. -1 when q is
  * outside the grid. */
-inline int32_t nearest_sample(const Model &m, float qx, float qy, float qz)
+inline int32_t nearest_sample(const Model &m, float qx, float qy, float qz, int32_t start = -1)
 {
-	int32_t i = m.grid.lookup(qx, qy, qz);
+	int32_t i = start >= 0 ? start : m.grid.lookup(qx, qy, qz);
 	if (i < 0)
 		return -1;
 	auto d2 = [&](int32_t k) {
@@ -181,9 +186,11 @@ inline int32_t nearest_sample(const Model &m, float qx, float qy, float qz)
 }
 
 /* The exact closest point on a mesh model's surface to q (M): over the triangles of the nearest sample and its
- * neighbours. *c the point, *n the unit direction of the distance gradient (the face normal inside a face, from
+ * neighbours. hint (optional, in and out): the nearest sample of the same point at the previous ICP iteration,
+ * where the search starts instead of the grid (the pose moved little: a step or two of descent, no grid miss);
+ * -1 at first. *c the point, *n the unit direction of the distance gradient (the face normal inside a face, from
  * c to q on an edge or a vertex), *d the signed distance along n. False outside the grid or for a cloud model. */
-bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], float *d);
+bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], float *d, int32_t *hint = nullptr);
 
 /* Open-addressing hash from a voxel key to a voxel index. */
 struct VoxHash {

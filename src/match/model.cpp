@@ -172,16 +172,27 @@ static inline void closest_tri(const float *a, const float *b, const float *c, c
 	*inside = true;
 }
 
-bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], float *d)
+bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], float *d, int32_t *hint)
 {
 	if (m.stri.empty())
 		return false;
-	int32_t si = m.grid.lookup(q[0], q[1], q[2]);
-	if (si < 0)
-		return false;
-	/* on a large flat facet, away from edges, the grid's sample is as good as the nearest: same plane */
-	if (!m.flat[si] || m.near_edge[si])
-		si = nearest_sample(m, q[0], q[1], q[2]);
+	int32_t si;
+	if (hint && *hint >= 0) {
+		if (!m.grid.inside(q[0], q[1], q[2]))
+			return false;
+		si = *hint;
+		if (!m.flat[si] || m.near_edge[si]) /* on a flat facet's interior it still is (the pose moved little) */
+			si = nearest_sample(m, q[0], q[1], q[2], si);
+	} else {
+		si = m.grid.lookup(q[0], q[1], q[2]);
+		if (si < 0)
+			return false;
+		/* on a large flat facet, away from edges, the grid's sample is as good as the nearest: same plane */
+		if (!m.flat[si] || m.near_edge[si])
+			si = nearest_sample(m, q[0], q[1], q[2]);
+	}
+	if (hint)
+		*hint = si;
 	if (!m.near_edge[si]) {
 		/* inside a face, away from its edges: the sample's own facet is the closest; its plane is exact */
 		const float *sp = &m.pts[3 * (size_t)si], *sn = &m.nrm[3 * (size_t)si];
