@@ -1023,6 +1023,14 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 				 * footprint): it finds a part among others that centroids and principal axes cannot */
 				if (pass == 1 && (double)A.size() < 1.3 * 0.6 * m.area / (vox * vox))
 					continue;
+				/* a set too small to cover min_coverage of the model's smallest top view (in voxels, with slack
+				 * for walls and the band a neighbour's removal takes) cannot be accepted as this model: a
+				 * plate's leftover stray voxels are not searched for plates */
+				int min_cells = 0;
+				for (const RestFace &f : m.faces)
+					min_cells = min_cells ? std::min(min_cells, f.mcells) : f.mcells;
+				if ((double)A.size() < 0.7 * p.min_coverage * min_cells)
+					continue;
 				hypotheses(mt, mi, s, A, cands, pass == 1);
 			}
 			if (cands.size() == before)

@@ -2,6 +2,7 @@
 #include "match_private.hpp"
 
 #include "clampless/error.h"
+#include "clampless/log.h"
 
 #include <jansson.h>
 
@@ -303,8 +304,12 @@ static void match_clusters(const Matcher &mt, const Scene &s, const std::vector<
 			int k = next.fetch_add(1);
 			if (k >= nt_todo)
 				break;
+			auto t0 = std::chrono::steady_clock::now();
 			match_cluster(mt, s, todo[k], &res[todo[k]]);
 			res[todo[k]].done = true;
+			cl_debug("match: cluster %d (%zu voxels): %zu detections in %.1f ms", todo[k], s.clusters[todo[k]].size(),
+				 res[todo[k]].dets.size(),
+				 std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
 		}
 	};
 	int nt = std::max(1, std::min(threads, nt_todo));
