@@ -838,11 +838,12 @@ void cycle_tick(struct daemon *d)
 				placed += d->step_placed[s], skipped += !d->step_placed[s];
 			double sweep_ms = (double)(t->t_sweep_end - t->t_sweep_start) / 1e6;
 			double latency_ms = t->t_first_target ? t->latency_ms : -1;
-			cl_notice("cycle %llu done: %d placed, %d skipped; sweep %.0f ms, extraction %.1f ms, matching %.1f ms, "
-				  "robot %.0f ms, sweep end to first target %.1f ms, total %.0f ms",
+			cl_notice("cycle %llu done: %d placed, %d skipped; sweep %.0f ms, extraction %.1f ms, matching %.1f ms after "
+				  "the sweep (%d of %d clusters during it), robot %.0f ms, sweep end to first target %.1f ms, total %.0f ms",
 				  (unsigned long long)d->cycle, placed, skipped, sweep_ms,
 				  (double)atomic_load(&d->acq.c.extract_ns) / 1e6 - t->extract_ms, t->match_ms,
-				  (double)t->robot_ns / 1e6, latency_ms, (double)(t->t_end - t->t_begin) / 1e6);
+				  d->match_result.clusters_reused, d->match_result.n_clusters, (double)t->robot_ns / 1e6, latency_ms,
+				  (double)(t->t_end - t->t_begin) / 1e6);
 			jrec(d, "cycle_end", json_pack("{s:s, s:i, s:i, s:f, s:f, s:f, s:f, s:f, s:f, s:f, s:f}", "outcome", "done",
 						       "placed", placed, "skipped", skipped, "sweep_ms", sweep_ms, "extract_ms",
 						       (double)atomic_load(&d->acq.c.extract_ns) / 1e6 - t->extract_ms, "match_ms",
