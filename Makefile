@@ -18,10 +18,10 @@ TEST_PKGS := cmocka
 # Debian packages the build and tests need; `make deps` installs the missing ones once.
 DEB_PKGS := build-essential pkg-config libopencv-dev libeigen3-dev libflann-dev liblz4-dev libaravis-dev \
             libusb-1.0-0-dev aravis-tools libmodbus-dev libcmocka-dev libsystemd-dev libconfig-dev \
-            libjansson-dev zlib1g-dev mbpoll iproute2 util-linux python3 valgrind
-# Only the comparison benchmarks need PCL (a large install) and nanoflann (bench_kdtree: is it 2x FLANN on our
-# work?), so only `make bench` asks for them.
-DEB_BENCH_PKGS := libpcl-dev libnanoflann-dev
+            libjansson-dev zlib1g-dev mbpoll iproute2 util-linux python3 valgrind libnanoflann-dev
+# Only the PCL comparison benchmark needs PCL (a large install), so only `make bench` asks for it. nanoflann
+# (headers only, for bench_kdtree: is it 2x FLANN on our work?) is above: `all` builds every benchmark.
+DEB_BENCH_PKGS := libpcl-dev
 
 HAVE_ARAVIS := $(shell pkg-config --exists aravis-0.8 2>/dev/null && echo 1)
 
