@@ -9,6 +9,8 @@
 #include <setjmp.h>
 #include <cmocka.h>
 
+#include "clampless/ctl.h"
+#include "clampless/error.h"
 #include "clampless/journal.h"
 #include "support/proc.h"
 
@@ -449,6 +451,51 @@ static void missing_part_looked_for_once_then_skipped(void **state)
 	json_decref(r);
 }
 
+/* The first step's part is not on the pallet: its rescan starts in the tick the match ends. The control
+ * socket must still hold the matched scan (it once kept the cloud the rescan had just emptied, through a null
+ * pointer), and the other steps go on. */
+static void first_step_missing_keeps_its_scan(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
+	cell_init(&c, "noplate");
+	c.scene = "tests/data/scene_no_plate.json";
+	start_sim(&c, 11, NULL);
+	static char sd[256]; /* the scans stay beside the logs: a failed look is judged on them */
+	snprintf(sd, sizeof sd, "daemon.scan_dir=%s", c.dir);
+	const char *const ex[] = { "-o", sd, NULL };
+	start_daemon(&c, 1, ex);
+	if (test_proc_wait_line(&c.daemon, true, "rescanning the pallet once before skipping", 90000, NULL, 0) < 0)
+		fail_msg("no rescan for the missing plate; see %s", c.daemon.err_path);
+	cl_ctl_client *cc;
+	assert_int_equal(cl_ctl_connect(c.ctl_sock, 2000, &cc), 0);
+	json_t *r;
+	void *bin = NULL;
+	size_t bin_len = 0;
+	if (cl_ctl_request(cc, "cloud", NULL, 5000, &r, &bin, &bin_len) != 0)
+		fail_msg("cloud: %s (%s)", cl_err_msg(), cl_ctl_client_error_code(cc));
+	json_int_t points = json_integer_value(json_object_get(r, "points"));
+	fprintf(stderr, "first step missing: the kept scan has %lld points (%s, cycle %lld)\n", (long long)points,
+		json_string_value(json_object_get(r, "source")), (long long)json_integer_value(json_object_get(r, "cycle")));
+	assert_true(points > 50000);
+	assert_int_equal(bin_len, (size_t)points * 3 * sizeof(float));
+	assert_string_equal(json_string_value(json_object_get(r, "source")), "cycle");
+	json_decref(r);
+	free(bin);
+	cl_ctl_close(cc);
+	assert_int_equal(daemon_wait(&c, 120000), 0);
+	json_t *rep = stop_sim_report(&c);
+	int placed_ok = 0;
+	journal_count(&c, "placed", &placed_ok);
+	fprintf(stderr, "first step missing: %d placed, %d skipped, %d scans\n", placed_ok,
+		journal_count(&c, "skipped", NULL), journal_count(&c, "scan", NULL));
+	assert_int_equal(test_count_lines(c.journal, "no plate found"), 1); /* skipped once, after one more look */
+	assert_true(placed_ok >= 1); /* the steps after it go on (full_cycle demands every part placed) */
+	assert_no_double_place(rep);
+	json_decref(rep);
+}
+
 static void modbus_dropped_mid_cycle_resumes(void **state)
 {
 	(void)state;
@@ -631,6 +678,7 @@ int main(void)
 		cmocka_unit_test_teardown(can_pose_source_full_cycle, teardown),
 		cmocka_unit_test_teardown(camera_power_cycled_between_scans, teardown),
 		cmocka_unit_test_teardown(missing_part_looked_for_once_then_skipped, teardown),
+		cmocka_unit_test_teardown(first_step_missing_keeps_its_scan, teardown),
 		cmocka_unit_test_teardown(modbus_dropped_mid_cycle_resumes, teardown),
 		cmocka_unit_test_teardown(camera_stopped_mid_sweep_rescans, teardown),
 		cmocka_unit_test_teardown(vacuum_lost_in_transfer_alarms, teardown),

@@ -55,7 +55,6 @@ struct ctl {
 	bool have_scan;
 	uint64_t scan_cycle;
 	const char *scan_source;
-	int64_t seen_match_end;
 	/* a manual scan */
 	enum manual_scan ms;
 	uint64_t ms_conn;
@@ -147,7 +146,8 @@ static int keep_scan(struct ctl *c, const char *source)
 	struct daemon *d = c->d;
 	if (cl_cloud_reserve(&c->cloud, d->cloud.n) < 0)
 		return -ENOMEM;
-	memcpy(c->cloud.xyz, d->cloud.xyz, d->cloud.n * 3 * sizeof(float));
+	if (d->cloud.n) /* an empty sweep's cloud may have no buffer yet */
+		memcpy(c->cloud.xyz, d->cloud.xyz, d->cloud.n * 3 * sizeof(float));
 	c->cloud.n = d->cloud.n;
 	c->have_scan = true;
 	c->scan_cycle = d->cycle;
@@ -436,16 +436,18 @@ static void on_tick(cl_evloop *loop, uint64_t n, void *user)
 	}
 	if (c->n_waiters || (atomic_load(&d->acq.scanning) && now - c->armed_ns > SNAP_EVERY_NS))
 		arm_snapshot(c);
-	/* the cycle's scan, once matched */
-	if (!d->match_running && d->times.t_match_end && d->times.t_match_end != c->seen_match_end &&
-	    d->times.t_match_end >= d->times.t_match_start && c->ms == MS_IDLE) {
-		c->seen_match_end = d->times.t_match_end;
-		if (d->match_rc >= 0 && keep_scan(c, "cycle") == 0) {
-			json_decref(c->detections);
-			c->detections = detections_json(d, &d->match_result);
-		}
-	}
 	ms_step(c);
+}
+
+void ctl_scan_matched(struct daemon *d)
+{
+	struct ctl *c = d->ctl;
+	if (!c || c->ms != MS_IDLE) /* a manual scan's own cloud and detections stay */
+		return;
+	if (keep_scan(c, "cycle") == 0) {
+		json_decref(c->detections);
+		c->detections = detections_json(d, &d->match_result);
+	}
 }
 
 /* ---- the requests ---- */

@@ -14,5 +14,9 @@ struct daemon;
 int ctl_open(struct daemon *d);
 /* Closes every client and removes the socket; a manual scan in flight is abandoned (laser off). */
 void ctl_close(struct daemon *d);
+/* The cycle's scan was matched: keep its cloud and detections for `cloud` and `detections`. Called on the loop
+ * thread before the cycle goes on (a rescan empties d->cloud within the same tick: polling for it later kept an
+ * empty cloud). */
+void ctl_scan_matched(struct daemon *d);
 
 #endif

@@ -7,6 +7,7 @@
  * made the pallet's picture stale (a fault, a lost link, a restart) rescans it, keeping the steps already
  * placed. A part on the cup is finished first. */
 #include "daemon.h"
+#include "ctl.h"
 
 #include "clampless/error.h"
 #include "clampless/log.h"
@@ -210,6 +211,7 @@ static void start_scan(struct daemon *d)
 {
 	drain_ring(d); /* whatever was left over from before */
 	match_begin_scan(d);
+	d->scans_in_cycle++;
 	d->cloud.n = 0;
 	d->times.frames = 0;
 	d->times.last_profile_ns = 0;
@@ -373,6 +375,7 @@ void cycle_match_done(struct daemon *d)
 		return;
 	}
 	build_parts(d);
+	ctl_scan_matched(d);
 	json_t *list = json_array();
 	for (size_t i = 0; i < d->match_result.n_detections; i++) {
 		const cl_detection *det = &d->match_result.detections[i];
@@ -699,6 +702,7 @@ void cycle_tick(struct daemon *d)
 		memset(d->step_placed, 0, sizeof d->step_placed);
 		memset(d->step_missed, 0, sizeof d->step_missed);
 		d->looked_again = false;
+		d->scans_in_cycle = 0;
 		memset(&d->times, 0, sizeof d->times);
 		d->times.t_begin = now;
 		d->times.extract_ms = (double)atomic_load(&d->acq.c.extract_ns) / 1e6; /* the counter's value now */
@@ -781,7 +785,11 @@ void cycle_tick(struct daemon *d)
 		d->times.points = d->cloud.n;
 		if (d->scan_dir[0]) {
 			char path[700];
-			snprintf(path, sizeof path, "%s/scan-%06llu.ply", d->scan_dir, (unsigned long long)d->cycle);
+			if (d->scans_in_cycle <= 1)
+				snprintf(path, sizeof path, "%s/scan-%06llu.ply", d->scan_dir, (unsigned long long)d->cycle);
+			else /* a rescan's cloud beside the first: the two are what a failed look is judged on */
+				snprintf(path, sizeof path, "%s/scan-%06llu-%d.ply", d->scan_dir, (unsigned long long)d->cycle,
+					 d->scans_in_cycle);
 			if (cl_cloud_write_ply(path, &d->cloud, CL_PLY_BINARY_LE) < 0)
 				cl_warn("saving the scan: %s", cl_err_msg());
 		}

@@ -173,6 +173,7 @@ struct daemon {
 	char pallet[64];
 	bool cycle_open;
 	int rescans;
+	int scans_in_cycle; /* this cycle's scans so far (each rescan counts) */
 	struct cl_cell_status st;
 	bool st_valid;
 	bool link_up;
