@@ -517,6 +517,37 @@ static void split_by_occlusion(void **state)
 	cl_match_result_finish(&r);
 }
 
+/* A daemon scan (tests/data/scan_pin_in_two_pieces.ply, cropped from a clamplessd scan of cellsim's pallet): a
+ * lying pin in two clusters. Each piece's fit is a pin; the shorter one's slid 5.3 mm along the axis, where its
+ * surface lies on the other's: they are one part, and the fit with more inliers (the true one) is kept. */
+static void pin_in_two_pieces_from_a_scan(void **state)
+{
+	(void)state;
+	cl_match_params p;
+	cl_match_params_default(&p);
+	cl_match *m;
+	assert_int_equal(cl_match_create(&p, &m), 0);
+	double store[64][9];
+	cl_match_symmetry sym;
+	assert_int_equal(cl_match_symmetry_parse("z:2", &sym, store), 0);
+	if (cl_match_add_file(m, "pin", "config/models/pin.stl", &sym) < 0)
+		fail_msg("%s", cl_err_msg());
+	cl_cloud c;
+	if (cl_cloud_read_ply("tests/data/scan_pin_in_two_pieces.ply", &c) < 0)
+		fail_msg("%s", cl_err_msg());
+	cl_match_result r;
+	assert_int_equal(cl_match_run(m, &c, &r), 0);
+	assert_true(r.n_clusters >= 2);
+	assert_int_equal(r.n_detections, 1);
+	/* cellsim's truth: yaw 70 deg, at (270, 185, 8) */
+	cl_tf truth = rest(70, 270, 185);
+	truth.t[2] = 8;
+	expect_pose(m, &r, 0, &truth, 0.5, 2.0);
+	cl_match_result_finish(&r);
+	cl_cloud_finish(&c);
+	cl_match_destroy(m);
+}
+
 static void partial_view(void **state)
 {
 	fixture *f = *state;
@@ -818,6 +849,7 @@ int main(void)
 		cmocka_unit_test(pallet_with_noise_holes_outliers),
 		cmocka_unit_test(touching_parts),
 		cmocka_unit_test(split_by_occlusion),
+		cmocka_unit_test(pin_in_two_pieces_from_a_scan),
 		cmocka_unit_test(partial_view),
 		cmocka_unit_test(symmetric_parts_canonical),
 		cmocka_unit_test(unknown_shapes),

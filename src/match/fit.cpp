@@ -993,6 +993,43 @@ std::vector<std::vector<int32_t>> components(const Scene &s, const std::vector<i
 	return out;
 }
 
+/* How many voxels of the set a model at T_Q_M explains (centroid within max(2 mm, a voxel) of its surface). */
+size_t explained(const Model &m, const Scene &s, const Pose &T, const std::vector<int32_t> &set)
+{
+	Pose Ti = T.inverse();
+	size_t n = 0;
+	for (int32_t v : set) {
+		const float *pv = &s.vc[3 * (size_t)v];
+		Vec3 q = Ti * Vec3(pv[0], pv[1], pv[2]);
+		Corr c;
+		if (corr(m, (float)q[0], (float)q[1], (float)q[2], &c) && c.dist <= std::max(2.0, s.voxel))
+			n++;
+	}
+	return n;
+}
+
+/* The set and the voxels of other clusters within the largest model's radius of its centroid. */
+std::vector<int32_t> with_neighbours(const Matcher &mt, const Scene &s, int ci, const std::vector<int32_t> &set)
+{
+	double r = 0;
+	for (const Model &m : mt.models)
+		r = std::max(r, m.radius);
+	Vec3 c = Vec3::Zero();
+	for (int32_t v : set)
+		c += Vec3(s.vc[3 * (size_t)v], s.vc[3 * (size_t)v + 1], s.vc[3 * (size_t)v + 2]);
+	c /= (double)std::max<size_t>(1, set.size());
+	std::vector<int32_t> out(set);
+	for (size_t v = 0; v < s.vcluster.size(); v++) {
+		int32_t k = s.vcluster[v];
+		if (k < 0 || k == ci)
+			continue;
+		Vec3 p(s.vc[3 * v], s.vc[3 * v + 1], s.vc[3 * v + 2]);
+		if ((p - c).squaredNorm() <= r * r)
+			out.push_back((int32_t)v);
+	}
+	return out;
+}
+
 } // namespace
 
 void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out)
@@ -1015,7 +1052,14 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 		std::vector<Cand> cands;
 		int chosen = -1, fallback = -1;
 		Fine best, fallback_fit;
-		for (int pass = 0; pass < 2 && chosen < 0; pass++) {
+		std::vector<int32_t> joined; /* pass 2's set */
+		for (int pass = 0; pass < 3 && chosen < 0; pass++) {
+			/* pass 2: the set with the other clusters' voxels within reach of a model (a part split by
+			 * occlusion: an upright bracket whose inner wall is hidden leaves its base and the wall's top
+			 * apart, and the base alone fits a pose slid along it); only a clean fit of it is taken */
+			if (pass == 2 && (joined = with_neighbours(mt, s, ci, A)).size() == A.size())
+				break;
+			const std::vector<int32_t> &region = pass == 2 ? joined : A;
 			size_t before = cands.size();
 			for (int mi = 0; mi < (int)mt.models.size(); mi++) {
 				const Model &m = mt.models[mi];
@@ -1029,9 +1073,9 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 				int min_cells = 0;
 				for (const RestFace &f : m.faces)
 					min_cells = min_cells ? std::min(min_cells, f.mcells) : f.mcells;
-				if ((double)A.size() < 0.7 * p.min_coverage * min_cells)
+				if ((double)region.size() < 0.7 * p.min_coverage * min_cells)
 					continue;
-				hypotheses(mt, mi, s, A, cands, pass == 1);
+				hypotheses(mt, mi, s, region, cands, pass == 1);
 			}
 			if (cands.size() == before)
 				continue;
@@ -1039,7 +1083,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			 * full count for the best few (over all models), scored there */
 			std::vector<Cand> nc(cands.begin() + before, cands.end());
 			cands.resize(before);
-			std::vector<float> cs = centroids(s, A, 1000);
+			std::vector<float> cs = centroids(s, region, 1000);
 			size_t ncs = cs.size() / 3;
 			const double tau = std::max(1.0, 0.5 * vox);
 			for (Cand &c : nc) {
@@ -1089,7 +1133,11 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 					 * touching parts a pose straddling two can pass, less cleanly than a part's own. Such
 					 * a fit waits for pass 1's votes and is taken only when they find nothing. */
 					bool clean = f.frac >= 0.93 && f.vc.see_frac() <= 0.02;
-					if (pass == 0 && !clean) {
+					/* pass 2's fit must be of this set's part, not only of a neighbour's: most of the set
+					 * on it (an unknown object beside a plate stays unknown) */
+					if (pass == 2 && explained(mt.models[nc[k].model], s, f.T, A) < 0.5 * A.size())
+						continue;
+					if ((pass == 0 || pass == 2) && !clean) {
 						if (fallback < 0) {
 							fallback = (int)cands.size() + k;
 							fallback_fit = std::move(f);

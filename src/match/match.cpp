@@ -326,54 +326,75 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 			 cl_match_result *out)
 {
 	int nc = (int)s.clusters.size();
-	/* one detection for a part found in two clusters (the one with more inliers) */
 	std::vector<cl_detection> dets;
 	for (const ClusterResult &r : res)
 		for (const cl_detection &d : r.dets)
 			dets.push_back(d);
 	std::vector<char> drop(dets.size(), 0);
-	for (size_t i = 0; i < dets.size(); i++)
-		for (size_t j = i + 1; j < dets.size(); j++) {
-			if (drop[i] || drop[j] || dets[i].model != dets[j].model)
-				continue;
-			double a, t;
-			sym_distance(mt.models[dets[i].model], pose_from_tf(dets[i].T_P_M), pose_from_tf(dets[j].T_P_M), &a, &t);
-			if (a > 5 * M_PI / 180 || t > 4.0)
-				continue;
-			if (dets[j].n_inliers > dets[i].n_inliers)
-				drop[i] = 1;
-			else
-				drop[j] = 1;
-		}
-	/* solids cannot interpenetrate: of two detections that do (more than 5 % of one's surface more than 1 mm
-	 * inside the other), the one with fewer inliers goes */
-	const Pose T_Q_P = s.T_P_Q.inverse();
-	auto inside_frac = [&](const cl_detection &a, const cl_detection &b) {
+	/* a's surface against b's, both as placed: the fraction of a's samples inside b by more than 1 mm, and the
+	 * fraction on b's surface (within 1 mm) or inside it */
+	auto overlap = [&](const cl_detection &a, const cl_detection &b, double *inside, double *shared) {
 		const Model &ma = mt.models[a.model], &mb = mt.models[b.model];
 		Pose T = pose_from_tf(b.T_P_M).inverse() * pose_from_tf(a.T_P_M); /* a's model frame into b's */
-		size_t n = ma.hm.size() / 3, step = std::max<size_t>(1, n / 2000), tot = 0, in = 0;
+		size_t n = ma.hm.size() / 3, step = std::max<size_t>(1, n / 2000), tot = 0, in = 0, on = 0;
 		for (size_t i = 0; i < n; i += step, tot++) {
 			Vec3 q = T * Vec3(ma.hm[3 * i], ma.hm[3 * i + 1], ma.hm[3 * i + 2]);
 			Corr c;
-			if (corr(mb, (float)q[0], (float)q[1], (float)q[2], &c) && c.dpl < -1.0f)
+			if (!corr(mb, (float)q[0], (float)q[1], (float)q[2], &c))
+				continue;
+			if (c.dpl < -1.0f)
 				in++;
+			else if (c.dist <= 1.0f)
+				on++;
 		}
-		return tot ? (double)in / tot : 0.0;
+		*inside = tot ? (double)in / tot : 0.0;
+		*shared = tot ? (double)(in + on) / tot : 0.0;
 	};
+	auto near = [&](const cl_detection &a, const cl_detection &b) {
+		const Vec3 ta(a.T_P_M.t[0], a.T_P_M.t[1], a.T_P_M.t[2]), tb(b.T_P_M.t[0], b.T_P_M.t[1], b.T_P_M.t[2]);
+		return (ta - tb).norm() <= 2 * (mt.models[a.model].radius + mt.models[b.model].radius);
+	};
+	/* the weaker of two: an ambiguous fit before a clear one, then the one with fewer inliers */
+	auto drop_weaker = [&](size_t i, size_t j) {
+		if (dets[i].ambiguous != dets[j].ambiguous)
+			drop[dets[i].ambiguous ? i : j] = 1;
+		else if (dets[j].n_inliers > dets[i].n_inliers)
+			drop[i] = 1;
+		else
+			drop[j] = 1;
+	};
+	/* one detection for a part found in two clusters (the stronger): the same pose, or one that
+	 * lies mostly on the other's surface (a lying pin seen in two pieces, one piece's fit slid along the axis
+	 * by 5 mm: coaxial, each inside the other by nothing, so the solids test below passes it) */
 	for (size_t i = 0; i < dets.size(); i++)
 		for (size_t j = i + 1; j < dets.size(); j++) {
-			if (drop[i] || drop[j])
+			if (drop[i] || drop[j] || dets[i].model != dets[j].model || !near(dets[i], dets[j]))
 				continue;
-			const Vec3 ti(dets[i].T_P_M.t[0], dets[i].T_P_M.t[1], dets[i].T_P_M.t[2]),
-				tj(dets[j].T_P_M.t[0], dets[j].T_P_M.t[1], dets[j].T_P_M.t[2]);
-			if ((ti - tj).norm() > 2 * (mt.models[dets[i].model].radius + mt.models[dets[j].model].radius))
+			double a, t;
+			sym_distance(mt.models[dets[i].model], pose_from_tf(dets[i].T_P_M), pose_from_tf(dets[j].T_P_M), &a, &t);
+			if (a > 5 * M_PI / 180)
 				continue;
-			if (std::max(inside_frac(dets[i], dets[j]), inside_frac(dets[j], dets[i])) <= 0.05)
+			double in_ij, sh_ij, in_ji, sh_ji;
+			if (t > 4.0) {
+				overlap(dets[i], dets[j], &in_ij, &sh_ij);
+				overlap(dets[j], dets[i], &in_ji, &sh_ji);
+				if (std::max(sh_ij, sh_ji) <= 0.6)
+					continue;
+			}
+			drop_weaker(i, j);
+		}
+	/* solids cannot interpenetrate: of two detections that do (more than 5 % of one's surface more than 1 mm
+	 * inside the other), the weaker goes */
+	const Pose T_Q_P = s.T_P_Q.inverse();
+	for (size_t i = 0; i < dets.size(); i++)
+		for (size_t j = i + 1; j < dets.size(); j++) {
+			if (drop[i] || drop[j] || !near(dets[i], dets[j]))
 				continue;
-			if (dets[j].n_inliers > dets[i].n_inliers)
-				drop[i] = 1;
-			else
-				drop[j] = 1;
+			double in_ij, sh_ij, in_ji, sh_ji;
+			overlap(dets[i], dets[j], &in_ij, &sh_ij);
+			overlap(dets[j], dets[i], &in_ji, &sh_ji);
+			if (std::max(in_ij, in_ji) > 0.05)
+				drop_weaker(i, j);
 		}
 	std::vector<cl_detection> kept;
 	for (size_t i = 0; i < dets.size(); i++)
