@@ -517,35 +517,59 @@ static void split_by_occlusion(void **state)
 	cl_match_result_finish(&r);
 }
 
-/* A daemon scan (tests/data/scan_pin_in_two_pieces.ply, cropped from a clamplessd scan of cellsim's pallet): a
- * lying pin in two clusters. Each piece's fit is a pin; the shorter one's slid 5.3 mm along the axis, where its
- * surface lies on the other's: they are one part, and the fit with more inliers (the true one) is kept. */
-static void pin_in_two_pieces_from_a_scan(void **state)
+/* One part of cellsim's pallet in a clamplessd scan, cropped (tests/data/scan_*.ply), matched against the shipped
+ * models: a single detection within tolerance of cellsim's truth (x, y, z, yaw). */
+static void expect_one_from_scan(const char *ply, const char *model, const double truth_xyz_yaw[4], double tol_mm,
+				 double tol_deg)
 {
-	(void)state;
 	cl_match_params p;
 	cl_match_params_default(&p);
 	cl_match *m;
 	assert_int_equal(cl_match_create(&p, &m), 0);
 	double store[64][9];
 	cl_match_symmetry sym;
+	assert_int_equal(cl_match_symmetry_parse("z:2,flip", &sym, store), 0);
+	if (cl_match_add_file(m, "plate", "config/models/plate.stl", &sym) < 0 ||
+	    cl_match_add_file(m, "bracket", "config/models/bracket.stl", NULL) < 0)
+		fail_msg("%s", cl_err_msg());
 	assert_int_equal(cl_match_symmetry_parse("z:2", &sym, store), 0);
 	if (cl_match_add_file(m, "pin", "config/models/pin.stl", &sym) < 0)
 		fail_msg("%s", cl_err_msg());
+	int mi = !strcmp(model, "plate") ? 0 : !strcmp(model, "bracket") ? 1 : 2;
 	cl_cloud c;
-	if (cl_cloud_read_ply("tests/data/scan_pin_in_two_pieces.ply", &c) < 0)
+	if (cl_cloud_read_ply(ply, &c) < 0)
 		fail_msg("%s", cl_err_msg());
 	cl_match_result r;
 	assert_int_equal(cl_match_run(m, &c, &r), 0);
 	assert_true(r.n_clusters >= 2);
 	assert_int_equal(r.n_detections, 1);
-	/* cellsim's truth: yaw 70 deg, at (270, 185, 8) */
-	cl_tf truth = rest(70, 270, 185);
-	truth.t[2] = 8;
-	expect_pose(m, &r, 0, &truth, 0.5, 2.0);
+	assert_int_equal(r.detections[0].model, mi);
+	cl_tf truth = rest(truth_xyz_yaw[3], truth_xyz_yaw[0], truth_xyz_yaw[1]);
+	truth.t[2] = truth_xyz_yaw[2];
+	expect_pose(m, &r, mi, &truth, tol_mm, tol_deg);
+	assert_int_equal(r.unknown_clusters, 0);
 	cl_match_result_finish(&r);
 	cl_cloud_finish(&c);
 	cl_match_destroy(m);
+}
+
+/* A lying pin in two clusters. Each piece's fit is a pin; the shorter one's slid 5.3 mm along the axis, where
+ * its surface lies on the other's: they are one part, and the stronger fit (the true one) is kept. */
+static void pin_in_two_pieces_from_a_scan(void **state)
+{
+	(void)state;
+	const double truth[4] = { 270, 185, 8, 70 };
+	expect_one_from_scan("tests/data/scan_pin_in_two_pieces.ply", "pin", truth, 0.5, 2.0);
+}
+
+/* An upright bracket whose inner wall the camera cannot see: its base, the wall's top and a sliver apart. The
+ * base alone fitted a pose 6 mm and 5 degrees off (clean enough to pass, not clean); with the neighbouring
+ * clusters' voxels it is found where it is. */
+static void upright_bracket_in_pieces_from_a_scan(void **state)
+{
+	(void)state;
+	const double truth[4] = { 215, 45, 0, -35 };
+	expect_one_from_scan("tests/data/scan_upright_bracket_in_pieces.ply", "bracket", truth, 0.5, 0.5);
 }
 
 static void partial_view(void **state)
@@ -850,6 +874,7 @@ int main(void)
 		cmocka_unit_test(touching_parts),
 		cmocka_unit_test(split_by_occlusion),
 		cmocka_unit_test(pin_in_two_pieces_from_a_scan),
+		cmocka_unit_test(upright_bracket_in_pieces_from_a_scan),
 		cmocka_unit_test(partial_view),
 		cmocka_unit_test(symmetric_parts_canonical),
 		cmocka_unit_test(unknown_shapes),
