@@ -1008,12 +1008,10 @@ size_t explained(const Model &m, const Scene &s, const Pose &T, const std::vecto
 	return n;
 }
 
-/* The set and the voxels of other clusters within the largest model's radius of its centroid. */
-std::vector<int32_t> with_neighbours(const Matcher &mt, const Scene &s, int ci, const std::vector<int32_t> &set)
+/* The set and the voxels of other clusters within the model's radius of its centroid. */
+std::vector<int32_t> with_neighbours(const Model &m, const Scene &s, int ci, const std::vector<int32_t> &set)
 {
-	double r = 0;
-	for (const Model &m : mt.models)
-		r = std::max(r, m.radius);
+	const double r = m.radius;
 	Vec3 c = Vec3::Zero();
 	for (int32_t v : set)
 		c += Vec3(s.vc[3 * (size_t)v], s.vc[3 * (size_t)v + 1], s.vc[3 * (size_t)v + 2]);
@@ -1054,15 +1052,19 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 		Fine best, fallback_fit;
 		std::vector<int32_t> joined; /* pass 2's set */
 		for (int pass = 0; pass < 3 && chosen < 0; pass++) {
-			/* pass 2: the set with the other clusters' voxels within reach of a model (a part split by
-			 * occlusion: an upright bracket whose inner wall is hidden leaves its base and the wall's top
-			 * apart, and the base alone fits a pose slid along it); only a clean fit of it is taken */
-			if (pass == 2 && (joined = with_neighbours(mt, s, ci, A)).size() == A.size())
+			/* pass 2: when the set fits a model but not cleanly, that model again on the set with the other
+			 * clusters' voxels within its reach (a part split by occlusion: an upright bracket whose inner
+			 * wall is hidden leaves its base and the wall's top apart, and the base alone fits a pose slid
+			 * along it); only a clean fit of it is taken */
+			if (pass == 2 && (fallback < 0 ||
+					  (joined = with_neighbours(mt.models[cands[fallback].model], s, ci, A)).size() == A.size()))
 				break;
 			const std::vector<int32_t> &region = pass == 2 ? joined : A;
 			size_t before = cands.size();
 			for (int mi = 0; mi < (int)mt.models.size(); mi++) {
 				const Model &m = mt.models[mi];
+				if (pass == 2 && mi != cands[fallback].model)
+					continue;
 				/* pass 1 votes for the translation over the whole set (a Hough search over the model's
 				 * footprint): it finds a part among others that centroids and principal axes cannot */
 				if (pass == 1 && (double)A.size() < 1.3 * 0.6 * m.area / (vox * vox))
