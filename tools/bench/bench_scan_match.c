@@ -36,7 +36,7 @@ enum { N_MODELS = 3 };
 
 struct row {
 	const char *name;
-	int scenes, parts, found, missed, fp, ambiguous, unknown, n_t, n_pick, n_time8;
+	int scenes, parts, parts_seen, found, missed, missed_seen, fp, ambiguous, unknown, n_t, n_pick, n_time8;
 	double terr[MAX_SAMPLES], rerr[MAX_SAMPLES], pick_r[MAX_SAMPLES], pick_t[MAX_SAMPLES], time_ms[MAX_SAMPLES],
 		time8[MAX_SAMPLES];
 	double points;
@@ -197,9 +197,37 @@ static cl_match *make_matcher(void)
 	return m;
 }
 
+/* Scan points on a part: above the pallet (z > 1 mm) and inside its model's bounding box grown by 1 mm, in its
+ * true pose. A part the laser or the camera never reached (outside the fan, in another's shadow) has none. */
+static int points_on(const cl_scene *sc, int part, const cl_cloud *cloud)
+{
+	const cl_scene_part *pt = &sc->parts[part];
+	const cl_mesh *mesh = &sc->models[pt->model].mesh;
+	float lo[3] = { 1e30f, 1e30f, 1e30f }, hi[3] = { -1e30f, -1e30f, -1e30f };
+	for (uint32_t i = 0; i < mesh->n_vertices; i++)
+		for (int d = 0; d < 3; d++) {
+			lo[d] = fminf(lo[d], mesh->vertices[3 * i + d] - 1);
+			hi[d] = fmaxf(hi[d], mesh->vertices[3 * i + d] + 1);
+		}
+	cl_tf Ti = cl_tf_inv(&pt->T_P_M);
+	int n = 0;
+	for (size_t i = 0; i < cloud->n; i++) {
+		const float *p = &cloud->xyz[3 * i];
+		if (!(p[2] > 1))
+			continue;
+		double q[3], pp[3] = { p[0], p[1], p[2] };
+		cl_tf_apply(&Ti, pp, q);
+		if (q[0] >= lo[0] && q[0] <= hi[0] && q[1] >= lo[1] && q[1] <= hi[1] && q[2] >= lo[2] && q[2] <= hi[2])
+			n++;
+	}
+	return n;
+}
+
 /* Each truth part against the unused detection of its model nearest to it (within 10 mm); what is left over is
- * a false positive. */
-static void score(const cl_match *m, const cl_scene *sc, const cl_match_result *r, struct row *row)
+ * a false positive. Parts with fewer than SEEN_POINTS scan points on them count apart (not seen). */
+#define SEEN_POINTS 1000
+static void score(const cl_match *m, const cl_scene *sc, const cl_cloud *cloud, const cl_match_result *r,
+		  struct row *row)
 {
 	char used[256] = { 0 };
 	for (int i = 0; i < sc->n_parts; i++) {
@@ -219,11 +247,15 @@ static void score(const cl_match *m, const cl_scene *sc, const cl_match_result *
 			}
 		}
 		row->parts++;
+		int seen = points_on(sc, i, cloud);
+		if (seen >= SEEN_POINTS)
+			row->parts_seen++;
 		if (best < 0) {
 			row->missed++;
+			row->missed_seen += seen >= SEEN_POINTS;
 			const cl_tf *T = &pt->T_P_M;
-			printf("#   missed: %s at (%.1f, %.1f, %.1f), its z axis (%.2f, %.2f, %.2f)\n", sc->models[pt->model].name,
-			       T->t[0], T->t[1], T->t[2], T->r[2], T->r[5], T->r[8]);
+			printf("#   missed: %s at (%.1f, %.1f, %.1f), its z axis (%.2f, %.2f, %.2f), %d scan points on it\n",
+			       sc->models[pt->model].name, T->t[0], T->t[1], T->t[2], T->r[2], T->r[5], T->r[8], seen);
 			continue;
 		}
 		if (best_t > 1 || best_a > 2 * M_PI / 180)
@@ -253,6 +285,8 @@ static void score(const cl_match *m, const cl_scene *sc, const cl_match_result *
 		}
 	row->unknown += r->unknown_clusters;
 }
+
+static const char *save_dir; /* --save DIR: each pallet's cloud (PLY) and truth (scene JSON), for clamplessctl */
 
 static int run_row(struct cell *c, cl_match *m, struct row *row, int upright, int pallets, int verbose)
 {
@@ -286,6 +320,15 @@ static int run_row(struct cell *c, cl_match *m, struct row *row, int upright, in
 			cl_cloud_finish(&cloud);
 			return -1;
 		}
+		if (save_dir) {
+			char path[600];
+			snprintf(path, sizeof path, "%s/%s_%02d.ply", save_dir, row->name, k);
+			if (cl_cloud_write_ply(path, &cloud, CL_PLY_BINARY_LE) < 0)
+				fprintf(stderr, "bench_scan_match: %s\n", cl_err_msg());
+			snprintf(path, sizeof path, "%s/%s_%02d.json", save_dir, row->name, k);
+			if (cl_scene_write_json(c->scene, path) < 0)
+				fprintf(stderr, "bench_scan_match: %s\n", cl_err_msg());
+		}
 		frame_ms_sum += fms * nf;
 		frames += nf;
 		cl_match_result r;
@@ -295,7 +338,7 @@ static int run_row(struct cell *c, cl_match *m, struct row *row, int upright, in
 			return -1;
 		}
 		int before_missed = row->missed, before_fp = row->fp;
-		score(m, c->scene, &r, row);
+		score(m, c->scene, &cloud, &r, row);
 		row->scenes++;
 		row->points += (double)cloud.n;
 		if (row->scenes <= MAX_SAMPLES)
@@ -329,6 +372,9 @@ static void print_row(const struct row *r, const char *prefix)
 	printf("bench: %s.pickable_trans_err_p95 %.4f mm\n", prefix, quantile(r->pick_t, r->n_pick, 0.95));
 	printf("bench: %s.pickable_rot_err_p95 %.4f deg\n", prefix, quantile(r->pick_r, r->n_pick, 0.95));
 	printf("bench: %s.recall %.1f %%\n", prefix, r->parts ? 100.0 * r->found / r->parts : 0);
+	printf("bench: %s.parts_seen %d count\n", prefix, r->parts_seen);
+	printf("bench: %s.recall_seen %.1f %%\n", prefix,
+	       r->parts_seen ? 100.0 * (r->parts_seen - r->missed_seen) / r->parts_seen : 0);
 	printf("bench: %s.false_positives %d count\n", prefix, r->fp);
 	printf("bench: %s.ambiguous %d count\n", prefix, r->ambiguous);
 	printf("bench: %s.unknown_clusters %d count\n", prefix, r->unknown);
@@ -340,10 +386,12 @@ int main(int argc, char **argv)
 	for (int i = 1; i < argc; i++) {
 		if (!strcmp(argv[i], "--pallets") && i + 1 < argc)
 			pallets = atoi(argv[++i]);
+		else if (!strcmp(argv[i], "--save") && i + 1 < argc)
+			save_dir = argv[++i];
 		else if (!strcmp(argv[i], "-v"))
 			verbose = 1;
 		else {
-			fprintf(stderr, "usage: bench_scan_match [--pallets N] [-v]   (run from the repository's top)\n");
+			fprintf(stderr, "usage: bench_scan_match [--pallets N] [--save DIR] [-v]   (run from the repository's top)\n");
 			return 2;
 		}
 	}
@@ -368,15 +416,16 @@ int main(int argc, char **argv)
 	if (rc == 0) {
 		print_row(&up, "scan_match");
 		print_row(&any, "scan_match.any_face");
-		printf("# row (rendered scans)  ms/scene  trans med/p95 mm   rot med/p95 deg   recall  FP  ambiguous\n");
+		printf("# row (rendered scans)  ms/scene  trans med/p95 mm   rot med/p95 deg   recall (seen)     FP  ambiguous\n");
 		const struct row *rows[2] = { &up, &any };
 		for (int i = 0; i < 2; i++) {
 			const struct row *r = rows[i];
 			int ns = r->scenes < MAX_SAMPLES ? r->scenes : MAX_SAMPLES;
-			printf("# %-20s %8.1f   %.4f / %.4f   %.4f / %.4f   %5.1f %%  %d  %d\n", r->name,
+			printf("# %-20s %8.1f   %.4f / %.4f   %.4f / %.4f   %5.1f %% (%5.1f %%)  %d  %d\n", r->name,
 			       quantile(r->time_ms, ns, 0.5), quantile(r->terr, r->n_t, 0.5), quantile(r->terr, r->n_t, 0.95),
 			       quantile(r->rerr, r->n_t, 0.5), quantile(r->rerr, r->n_t, 0.95),
-			       r->parts ? 100.0 * r->found / r->parts : 0, r->fp, r->ambiguous);
+			       r->parts ? 100.0 * r->found / r->parts : 0,
+			       r->parts_seen ? 100.0 * (r->parts_seen - r->missed_seen) / r->parts_seen : 0, r->fp, r->ambiguous);
 		}
 	}
 	cl_match_destroy(m);
