@@ -408,6 +408,7 @@ static void begin_move(struct daemon *d, int index)
 			d->times.latency_ms = d->times.t_sweep_end ? (double)(d->times.t_first_target - d->times.t_sweep_end) / 1e6 : -1;
 			d->times.settle_ms = (double)(d->times.t_match_start - d->times.t_sweep_end) / 1e6;
 			d->times.plan_ms = (double)(d->times.t_first_target - d->times.t_match_end) / 1e6;
+			d->times.first_match_ms = d->times.match_ms;
 		}
 		send_move(d, linear ? CL_CMD_MOVE_LINEAR : CL_CMD_MOVE_TO, &d->plan.T_W_T[index], NULL,
 			  linear ? d->approach_speed : d->move_speed);
@@ -847,16 +848,18 @@ void cycle_tick(struct daemon *d)
 			double sweep_ms = (double)(t->t_sweep_end - t->t_sweep_start) / 1e6;
 			double latency_ms = t->t_first_target ? t->latency_ms : -1;
 			cl_notice("cycle %llu done: %d placed, %d skipped; sweep %.0f ms, extraction %.1f ms, matching %.1f ms after "
-				  "the sweep (%d of %d clusters during it), robot %.0f ms, sweep end to first target %.1f ms, total %.0f ms",
+				  "the sweep (%d of %d clusters during it), robot %.0f ms, sweep end to first target %.1f ms (its match "
+				  "%.1f ms), total %.0f ms",
 				  (unsigned long long)d->cycle, placed, skipped, sweep_ms,
 				  (double)atomic_load(&d->acq.c.extract_ns) / 1e6 - t->extract_ms, t->match_ms,
 				  d->match_result.clusters_reused, d->match_result.n_clusters, (double)t->robot_ns / 1e6, latency_ms,
-				  (double)(t->t_end - t->t_begin) / 1e6);
-			jrec(d, "cycle_end", json_pack("{s:s, s:i, s:i, s:f, s:f, s:f, s:f, s:f, s:f, s:f, s:f}", "outcome", "done",
-						       "placed", placed, "skipped", skipped, "sweep_ms", sweep_ms, "extract_ms",
+				  t->t_first_target ? t->first_match_ms : -1.0, (double)(t->t_end - t->t_begin) / 1e6);
+			jrec(d, "cycle_end", json_pack("{s:s, s:i, s:i, s:f, s:f, s:f, s:f, s:f, s:f, s:f, s:f, s:f}", "outcome",
+						       "done", "placed", placed, "skipped", skipped, "sweep_ms", sweep_ms, "extract_ms",
 						       (double)atomic_load(&d->acq.c.extract_ns) / 1e6 - t->extract_ms, "match_ms",
 						       t->match_ms, "robot_ms", (double)t->robot_ns / 1e6, "latency_ms", latency_ms,
-						       "settle_ms", t->t_first_target ? t->settle_ms : -1.0, "plan_ms",
+						       "settle_ms", t->t_first_target ? t->settle_ms : -1.0, "first_match_ms",
+						       t->t_first_target ? t->first_match_ms : -1.0, "plan_ms",
 						       t->t_first_target ? t->plan_ms : -1.0, "total_ms", (double)(t->t_end - t->t_begin) / 1e6));
 		}
 		d->cycle_open = false;

@@ -114,7 +114,8 @@ struct cycle_times {
 	int64_t t_begin, t_sweep_start, t_sweep_end, t_match_start, t_match_end, t_first_target, t_end;
 	double latency_ms; /* from the end of the sweep whose scan planned the first target to that target (set
 			    * with t_first_target; -1 when no sweep had ended); a later rescan moves t_sweep_end, not this */
-	double settle_ms, plan_ms; /* its parts: sweep end to match start, match end to that target */
+	double settle_ms, first_match_ms, plan_ms; /* its parts: sweep end to match start, the match, match end to that
+						   * target (match_ms is the cycle's last scan's) */
 	int64_t last_profile_ns; /* the newest profile taken into the cloud (its frame's time) */
 	int64_t robot_ns; /* time robot motions took */
 	double extract_ms, match_ms; /* extract_ms: the acquisition's running total when the cycle began */

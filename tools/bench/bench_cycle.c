@@ -28,7 +28,9 @@ static int on_record(json_t *rec, void *user)
 	a->latency[a->n] = lat >= 0 ? lat : NAN;
 	a->sweep[a->n] = json_number_value(json_object_get(rec, "sweep_ms"));
 	a->extract[a->n] = json_number_value(json_object_get(rec, "extract_ms"));
-	a->match[a->n] = json_number_value(json_object_get(rec, "match_ms"));
+	/* the latency's own match (a cycle that rescanned later ends with that scan's match_ms) */
+	json_t *fm = json_object_get(rec, "first_match_ms");
+	a->match[a->n] = json_number_value(fm && json_number_value(fm) >= 0 ? fm : json_object_get(rec, "match_ms"));
 	a->robot[a->n] = json_number_value(json_object_get(rec, "robot_ms"));
 	a->total[a->n] = json_number_value(json_object_get(rec, "total_ms"));
 	a->settle[a->n] = json_number_value(json_object_get(rec, "settle_ms"));
