@@ -40,6 +40,7 @@ struct row {
 	double terr[MAX_SAMPLES], rerr[MAX_SAMPLES], pick_r[MAX_SAMPLES], pick_t[MAX_SAMPLES], time_ms[MAX_SAMPLES],
 		time8[MAX_SAMPLES];
 	double points;
+	int model_of[MAX_SAMPLES]; /* the model of terr/rerr[i] */
 };
 
 static double now_ms(void)
@@ -266,6 +267,7 @@ static void score(const cl_match *m, const cl_scene *sc, const cl_cloud *cloud, 
 		used[best] = 1;
 		row->found++;
 		if (row->n_t < MAX_SAMPLES) {
+			row->model_of[row->n_t] = r->detections[best].model;
 			row->terr[row->n_t] = best_t;
 			row->rerr[row->n_t++] = best_a * 180 / M_PI;
 		}
@@ -357,6 +359,23 @@ static int run_row(struct cell *c, cl_match *m, struct row *row, int upright, in
 	return 0;
 }
 
+/* Errors of one model's detections (the row's medians and p95 hide which part they come from). */
+static void print_model_errors(const struct row *r)
+{
+	for (int mi = 0; mi < N_MODELS; mi++) {
+		double t[MAX_SAMPLES], a[MAX_SAMPLES];
+		int n = 0;
+		for (int i = 0; i < r->n_t; i++)
+			if (r->model_of[i] == mi) {
+				t[n] = r->terr[i];
+				a[n++] = r->rerr[i];
+			}
+		printf("# %-8s %-8s %3d found: trans med/p95/max %.4f / %.4f / %.4f mm, rot med/p95/max %.4f / %.4f / %.4f deg\n",
+		       r->name, models[mi].name, n, quantile(t, n, 0.5), quantile(t, n, 0.95), quantile(t, n, 1.0),
+		       quantile(a, n, 0.5), quantile(a, n, 0.95), quantile(a, n, 1.0));
+	}
+}
+
 static void print_row(const struct row *r, const char *prefix)
 {
 	int ns = r->scenes < MAX_SAMPLES ? r->scenes : MAX_SAMPLES;
@@ -414,6 +433,8 @@ int main(int argc, char **argv)
 	if (rc == 0)
 		rc = run_row(&c, m, &any, 0, pallets, verbose);
 	if (rc == 0) {
+		print_model_errors(&up);
+		print_model_errors(&any);
 		print_row(&up, "scan_match");
 		print_row(&any, "scan_match.any_face");
 		printf("# row (rendered scans)  ms/scene  trans med/p95 mm   rot med/p95 deg   recall (seen)     FP  ambiguous\n");
