@@ -354,6 +354,34 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 		const Vec3 ta(a.T_P_M.t[0], a.T_P_M.t[1], a.T_P_M.t[2]), tb(b.T_P_M.t[0], b.T_P_M.t[1], b.T_P_M.t[2]);
 		return (ta - tb).norm() <= 2 * (mt.models[a.model].radius + mt.models[b.model].radius);
 	};
+	const Pose T_Q_P = s.T_P_Q.inverse();
+	/* raw points of both detections' clusters within inlier_mm of a detection's surface: a count both poses are
+	 * judged on alike (each fit's own inliers come from its own point set) */
+	auto inliers_on = [&](const cl_detection &d, const cl_detection &a, const cl_detection &b) {
+		const Model &m = mt.models[d.model];
+		const Pose Ti = (T_Q_P * pose_from_tf(d.T_P_M)).inverse();
+		std::vector<int> cls{ a.cluster };
+		if (b.cluster != a.cluster)
+			cls.push_back(b.cluster);
+		size_t total = 0;
+		for (int ci : cls)
+			for (int32_t v : s.clusters[ci])
+				total += s.vstart[v + 1] - s.vstart[v];
+		const size_t step = std::max<size_t>(1, total / 8000);
+		size_t k = 0, n = 0;
+		for (int ci : cls)
+			for (int32_t v : s.clusters[ci])
+				for (uint32_t i = s.vstart[v]; i < s.vstart[v + 1]; i++) {
+					if (k++ % step)
+						continue;
+					Vec3 q = Ti * Vec3(s.raw[3 * (size_t)i], s.raw[3 * (size_t)i + 1], s.raw[3 * (size_t)i + 2]);
+					Corr c;
+					if (corr(m, (float)q[0], (float)q[1], (float)q[2], &c) && std::fabs(c.dpl) <= mt.p.inlier_mm &&
+					    c.dist <= 1.0f)
+						n++;
+				}
+		return n;
+	};
 	/* the weaker of two: an ambiguous fit before a clear one, then the one with fewer inliers */
 	auto drop_weaker = [&](size_t i, size_t j) {
 		if (dets[i].ambiguous != dets[j].ambiguous)
@@ -374,18 +402,24 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 			sym_distance(mt.models[dets[i].model], pose_from_tf(dets[i].T_P_M), pose_from_tf(dets[j].T_P_M), &a, &t);
 			if (a > 5 * M_PI / 180)
 				continue;
-			double in_ij, sh_ij, in_ji, sh_ji;
-			if (t > 4.0) {
-				overlap(dets[i], dets[j], &in_ij, &sh_ij);
-				overlap(dets[j], dets[i], &in_ji, &sh_ji);
-				if (std::max(sh_ij, sh_ji) <= 0.6)
-					continue;
+			if (t <= 4.0) { /* the same pose found twice */
+				drop_weaker(i, j);
+				continue;
 			}
-			drop_weaker(i, j);
+			double in_ij, sh_ij, in_ji, sh_ji;
+			overlap(dets[i], dets[j], &in_ij, &sh_ij);
+			overlap(dets[j], dets[i], &in_ji, &sh_ji);
+			if (std::max(sh_ij, sh_ji) <= 0.6)
+				continue;
+			/* one part at two poses: the one that explains more of the points both fits stand on stays */
+			size_t ni = inliers_on(dets[i], dets[i], dets[j]), nj = inliers_on(dets[j], dets[i], dets[j]);
+			if (ni == nj)
+				drop_weaker(i, j);
+			else
+				drop[ni < nj ? i : j] = 1;
 		}
 	/* solids cannot interpenetrate: of two detections that do (more than 5 % of one's surface more than 1 mm
 	 * inside the other), the weaker goes */
-	const Pose T_Q_P = s.T_P_Q.inverse();
 	for (size_t i = 0; i < dets.size(); i++)
 		for (size_t j = i + 1; j < dets.size(); j++) {
 			if (drop[i] || drop[j] || !near(dets[i], dets[j]))
