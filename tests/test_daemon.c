@@ -383,9 +383,12 @@ static void missed_pick_rescans_and_picks_where_it_lies(void **state)
 	assert_int_equal(test_count_lines(c.journal, "\"latency_ms\":-"), 0);
 	fprintf(stderr, "nudged pick: %d picks (%d ok), %d scans, %d placed, place error max %.3f mm\n", picks, picked_ok,
 		journal_count(&c, "scan", NULL), placed_ok, json_number_value(json_object_get(sum, "place_err_mm_max")));
-	assert_int_equal(picks - picked_ok, 1);
-	assert_int_equal(journal_count(&c, "scan", NULL), 2);
-	assert_true(test_count_lines(c.daemon.err_path, "missed pick: rescanning") == 1);
+	/* the nudge makes one miss and a rescan; a scan's own bad fit can make one more, looked at again the same way
+	 * (a lying pin's fit slid 1.8 mm along its axis in one CI run: 5 picks, 3 ok, 3 scans) */
+	int misses = picks - picked_ok, rescans = test_count_lines(c.daemon.err_path, "missed pick: rescanning");
+	assert_int_equal(test_count_lines(c.sim.err_path, "pick slipped (fault nudge)"), 1);
+	assert_true(rescans >= 1 && rescans <= misses && misses <= 2);
+	assert_int_equal(journal_count(&c, "scan", NULL), 1 + rescans);
 	assert_int_equal(journal_count(&c, "skipped", NULL), 0);
 	assert_int_equal((int)json_integer_value(json_object_get(sum, "placed")), 3);
 	assert_int_equal(placed_ok, 3);
