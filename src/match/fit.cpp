@@ -998,13 +998,8 @@ size_t explained(const Model &m, const Scene &s, const Pose &T, const std::vecto
 {
 	Pose Ti = T.inverse();
 	size_t n = 0;
-	for (int32_t v : set) {
-		const float *pv = &s.vc[3 * (size_t)v];
-		Vec3 q = Ti * Vec3(pv[0], pv[1], pv[2]);
-		Corr c;
-		if (corr(m, (float)q[0], (float)q[1], (float)q[2], &c) && c.dist <= std::max(2.0, s.voxel))
-			n++;
-	}
+	for (int32_t v : set)
+		n += explains_voxel(m, s, Ti, v);
 	return n;
 }
 
@@ -1169,12 +1164,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 		std::vector<char> expl(all.size(), 0);
 		int n_expl = 0;
 		for (size_t i = 0; i < all.size(); i++) {
-			if (!active[i])
-				continue;
-			const float *pv = &s.vc[3 * (size_t)all[i]];
-			Vec3 q = Bi * Vec3(pv[0], pv[1], pv[2]);
-			Corr c;
-			if (corr(bm, (float)q[0], (float)q[1], (float)q[2], &c) && c.dist <= std::max(2.0, vox)) {
+			if (active[i] && explains_voxel(bm, s, Bi, all[i])) {
 				expl[i] = 1;
 				n_expl++;
 			}
@@ -1192,12 +1182,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			Pose Ci = c.T.inverse();
 			int shared = 0, mine = 0;
 			for (size_t i = 0; i < all.size(); i++) {
-				if (!active[i])
-					continue;
-				const float *pv = &s.vc[3 * (size_t)all[i]];
-				Vec3 q = Ci * Vec3(pv[0], pv[1], pv[2]);
-				Corr cc;
-				if (corr(cm, (float)q[0], (float)q[1], (float)q[2], &cc) && cc.dist <= std::max(2.0, vox)) {
+				if (active[i] && explains_voxel(cm, s, Ci, all[i])) {
 					mine++;
 					shared += expl[i];
 				}

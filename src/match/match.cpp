@@ -439,19 +439,12 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 	for (const ClusterResult &r : res)
 		for (const auto &lv : r.leftovers) {
 			size_t explained = 0;
-			for (int32_t v : lv) {
-				Vec3 p(s.vc[3 * (size_t)v], s.vc[3 * (size_t)v + 1], s.vc[3 * (size_t)v + 2]);
-				for (const cl_detection &d : kept) {
-					Pose T = T_Q_P * pose_from_tf(d.T_P_M);
-					Vec3 q = T.inverse() * p;
-					Corr c;
-					if (corr(mt.models[d.model], (float)q[0], (float)q[1], (float)q[2], &c) &&
-					    c.dist <= std::max(2.0, s.voxel)) {
+			for (int32_t v : lv)
+				for (const cl_detection &d : kept)
+					if (explains_voxel(mt.models[d.model], s, (T_Q_P * pose_from_tf(d.T_P_M)).inverse(), v)) {
 						explained++;
 						break;
 					}
-				}
-			}
 			if (explained < lv.size() / 2)
 				unknown++;
 		}

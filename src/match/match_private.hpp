@@ -245,6 +245,16 @@ struct OutlierRef {
 /* ref: NULL, or used when set, else filled with this build's values. */
 int scene_build(Scene &s, const cl_match_params &p, const cl_cloud *cloud, OutlierRef *ref = nullptr);
 
+/* Does the model at the pose whose inverse is Ti (T_M_Q) explain voxel v: its centroid within max(2 mm, a voxel)
+ * of the surface? */
+inline bool explains_voxel(const Model &m, const Scene &s, const Pose &Ti, int32_t v)
+{
+	const float *pv = &s.vc[3 * (size_t)v];
+	Vec3 q = Ti * Vec3(pv[0], pv[1], pv[2]);
+	Corr c;
+	return corr(m, (float)q[0], (float)q[1], (float)q[2], &c) && c.dist <= std::max(2.0, s.voxel);
+}
+
 /* ICP (point-to-plane, Tukey-weighted, trimmed at a distance that shrinks from dmax0 to dmax1 over the
  * iterations) of points (Q, 3 floats each, every `step`-th of n) to the model; T is T_Q_M, updated in place.
  * planar: only yaw about z and x, y move (a part resting on the pallet). alpha >= 0: exact nearest samples

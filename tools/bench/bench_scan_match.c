@@ -19,6 +19,7 @@
 #include "clampless/scene.h"
 #include "clampless/triangulate.h"
 
+#include <errno.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -127,7 +128,7 @@ static int cell_open(struct cell *c)
 	uint32_t cap = c->line.along_rows ? h : w;
 	c->p3 = malloc(cl_profile3d_size(cap));
 	if (!c->img || !c->p3 || cl_profile_init(&c->prof, cap) < 0)
-		return cl_errorf(-12, "bench_scan_match: out of memory");
+		return cl_errorf(-ENOMEM, "bench_scan_match: out of memory");
 	c->p3->capacity = cap;
 	return 0;
 }
