@@ -392,7 +392,10 @@ static void missed_pick_rescans_and_picks_where_it_lies(void **state)
 	int misses = picks - picked_ok, rescans = test_count_lines(c.daemon.err_path, "missed pick: rescanning");
 	assert_int_equal(test_count_lines(c.sim.err_path, "pick slipped (fault nudge)"), 1);
 	assert_true(rescans >= 1 && rescans <= misses && misses <= 2);
-	assert_int_equal(journal_count(&c, "scan", NULL), 1 + rescans);
+	/* a scan that missed a part also gets its one more look before any pick (a plate unfound, once in CI) */
+	int looks = test_count_lines(c.daemon.err_path, "rescanning the pallet once before skipping");
+	assert_true(looks <= 1);
+	assert_int_equal(journal_count(&c, "scan", NULL), 1 + rescans + looks);
 	assert_int_equal(journal_count(&c, "skipped", NULL), 0);
 	assert_int_equal((int)json_integer_value(json_object_get(sum, "placed")), 3);
 	assert_int_equal(placed_ok, 3);
