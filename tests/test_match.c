@@ -572,6 +572,43 @@ static void upright_bracket_in_pieces_from_a_scan(void **state)
 	expect_one_from_scan("tests/data/scan_upright_bracket_in_pieces.ply", "bracket", truth, 0.5, 0.5);
 }
 
+/* A pin lying on its side with its flat straight up, as a real round pin settles (its centre of mass under its
+ * axis). The mesh's 128-facet cylinder rests on a facet whose normal is 1.4 degrees off that: held to the facet,
+ * the fit was rolled 1.4 degrees (the flat's edges 0.15 mm off) on every daemon scan of the cell's test pallet.
+ * The fine stages let a line contact roll: the flat the camera sees sets it. */
+static void lying_pin_rolls_to_its_flat(void **state)
+{
+	(void)state;
+	rng_state = 4242;
+	cl_mesh pin;
+	if (cl_mesh_read("config/models/pin.stl", &pin) < 0)
+		fail_msg("%s", cl_err_msg());
+	cl_match_params p;
+	cl_match_params_default(&p);
+	cl_match *m;
+	assert_int_equal(cl_match_create(&p, &m), 0);
+	double store[64][9];
+	cl_match_symmetry sym;
+	assert_int_equal(cl_match_symmetry_parse("z:2", &sym, store), 0);
+	assert_int_equal(cl_match_add_mesh(m, "pin", &pin, &sym), 0);
+	for (int k = 0; k < 3; k++) {
+		const double yaw[3] = { 70, -25, 160 };
+		part pt = { &pin, rest(yaw[k], 150 + 40 * k, 120) };
+		pt.T_P_M.t[2] = 8; /* the axis 8 mm up: the cylinder's lowest line on the pallet */
+		scan_opts o = default_scan();
+		cl_cloud c;
+		scan(&pt, 1, &o, &c);
+		cl_match_result r;
+		assert_int_equal(cl_match_run(m, &c, &r), 0);
+		assert_int_equal(r.n_detections, 1);
+		expect_pose(m, &r, 0, &pt.T_P_M, 0.1, 0.3);
+		cl_match_result_finish(&r);
+		cl_cloud_finish(&c);
+	}
+	cl_match_destroy(m);
+	cl_mesh_finish(&pin);
+}
+
 static void partial_view(void **state)
 {
 	fixture *f = *state;
@@ -875,6 +912,7 @@ int main(void)
 		cmocka_unit_test(split_by_occlusion),
 		cmocka_unit_test(pin_in_two_pieces_from_a_scan),
 		cmocka_unit_test(upright_bracket_in_pieces_from_a_scan),
+		cmocka_unit_test(lying_pin_rolls_to_its_flat),
 		cmocka_unit_test(partial_view),
 		cmocka_unit_test(symmetric_parts_canonical),
 		cmocka_unit_test(unknown_shapes),

@@ -16,10 +16,13 @@ typedef Eigen::Matrix<double, 6, 6> Mat6;
 typedef Eigen::Matrix<double, 6, 1> Vec6;
 
 /* One step of a point-to-plane ICP from its normal equations (H: the upper triangle of J^T W J, row by row;
- * g = J^T W r; the unknowns a rotation omega about c and a translation v). planar: yaw about z and x, y only,
- * so the part keeps resting on its face. Applies the step to T (T_Q_M). 1 when the step is below 0.1 um and
- * 1e-6 rad (converged), -1 when the system gave no finite step, else 0. */
-static int gauss_newton_step(const double H[21], const double g[6], bool planar, const Vec3 &c, Pose &T)
+ * g = J^T W r; the unknowns a rotation omega about c and a translation v). rest: a part lying on that face moves
+ * by yaw about z and x, y only; with roll, on a line contact (a cylinder on its side) it may also roll about the
+ * line (the fine stages: the coarse ones keep the facet, whose roll is near enough there). Applies the step to T
+ * (T_Q_M). 1 when the step is below 0.1 um and 1e-6 rad (converged), -1 when the system gave no
+ * finite step, else 0. */
+static int gauss_newton_step(const double H[21], const double g[6], const RestFace *rest, bool roll, const Vec3 &c,
+			     Pose &T)
 {
 	Mat6 A;
 	int k = 0;
@@ -33,19 +36,24 @@ static int gauss_newton_step(const double H[21], const double g[6], bool planar,
 	for (int a = 0; a < 6; a++)
 		gv[a] = g[a];
 	Vec6 x = Vec6::Zero();
-	if (planar) {
-		const int id[3] = { 2, 3, 4 };
-		Mat3 A3;
-		Vec3 g3;
-		for (int a = 0; a < 3; a++) {
-			g3[a] = gv[id[a]];
-			for (int b = 0; b < 3; b++)
-				A3(a, b) = A(id[a], id[b]);
+	if (rest) {
+		/* the motions it may make, as columns of B: solve in their span */
+		Eigen::Matrix<double, 6, 4> B = Eigen::Matrix<double, 6, 4>::Zero();
+		B(2, 0) = B(3, 1) = B(4, 2) = 1;
+		int nb = 3;
+		if (roll && rest->roll_M.squaredNorm() > 0) {
+			Vec3 a = T.R * rest->roll_M;
+			a[2] = 0; /* resting, the line is level */
+			if (a.norm() > 0.5) {
+				B.block<3, 1>(0, 3) = a.normalized();
+				nb = 4;
+			}
 		}
-		A3.diagonal().array() += 1e-6 * A3.trace() / 3 + 1e-12;
-		Vec3 x3 = A3.ldlt().solve(g3);
-		for (int a = 0; a < 3; a++)
-			x[id[a]] = x3[a];
+		Eigen::MatrixXd Bk = B.leftCols(nb);
+		Eigen::MatrixXd Ak = Bk.transpose() * A * Bk;
+		Eigen::VectorXd gk = Bk.transpose() * gv;
+		Ak.diagonal().array() += 1e-6 * Ak.trace() / nb + 1e-12;
+		x = Bk * Ak.ldlt().solve(gk);
 	} else {
 		A.diagonal().array() += 1e-6 * A.trace() / 6 + 1e-12;
 		x = A.ldlt().solve(gv);
@@ -62,7 +70,7 @@ static int gauss_newton_step(const double H[21], const double g[6], bool planar,
 }
 
 int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
-	bool planar, double alpha)
+	const RestFace *rest, double alpha, bool roll)
 {
 	int used = 0;
 	if (step < 1)
@@ -165,7 +173,7 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 		}
 		if (used < 6)
 			break;
-		if (gauss_newton_step(H, g, planar, c, T) != 0)
+		if (gauss_newton_step(H, g, rest, roll, c, T) != 0)
 			break;
 	}
 	T.R = orthonormalize(T.R);
@@ -507,7 +515,7 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 	auto add = [&](const Pose &T, int face) {
 		Pose X = T;
 		bool planar = face >= 0;
-		icp(m, sub.data(), ns, 1, X, 4, 4 * vox, 1.5 * vox, planar, -1);
+		icp(m, sub.data(), ns, 1, X, 4, 4 * vox, 1.5 * vox, rest_of(m, face), -1);
 		double sc = soft_score(m, sub.data(), ns, 1, X, tau);
 		if (planar)
 			sc *= quick_view(m.faces[face], s, X);
@@ -673,7 +681,7 @@ struct Fine {
  * sees of its outline) to their nearest scene point (FLANN kd-tree on the scene points), point-to-point. Seen
  * only from above, a face's points leave the part free to slide until a point falls off its outline; the
  * outline's pull towards the points centres it. */
-void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, bool planar)
+void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, const RestFace *rest)
 {
 	size_t n = pts.size() / 3;
 	if (n < 10)
@@ -800,7 +808,7 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 		}
 		if (used < 6)
 			break;
-		if (gauss_newton_step(H, g, planar, c, T) != 0)
+		if (gauss_newton_step(H, g, rest, false, c, T) != 0)
 			break;
 	}
 	T.R = orthonormalize(T.R);
@@ -845,17 +853,18 @@ void drop_owned(const Matcher &mt, const Found &found, std::vector<float> &pts)
 
 /* The fine stage from a pose near the truth: exact closest points on the mesh (the grid's lateral slack blurs
  * the outline by a millimetre), then both ways on the points near the result, then the fit's statistics. */
-void polish(const Matcher &mt, int mi, const Scene &s, bool planar, const Found &found, Fine &f)
+void polish(const Matcher &mt, int mi, const Scene &s, int face, const Found &found, Fine &f)
 {
 	const Model &m = mt.models[mi];
 	const cl_match_params &p = mt.p;
 	size_t n = f.pts.size() / 3;
-	icp(m, f.pts.data(), n, 1, f.T, 4, 1.0, std::max(0.3, p.inlier_mm), planar, 0);
+	const RestFace *rest = rest_of(m, face);
+	icp(m, f.pts.data(), n, 1, f.T, 4, 1.0, std::max(0.3, p.inlier_mm), rest, 0, true);
 	/* the points near the refined pose, once more */
 	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 	drop_owned(mt, found, f.pts);
 	n = f.pts.size() / 3;
-	icp_both_ways(m, f.pts, f.T, 5, std::max(0.3, p.inlier_mm), planar);
+	icp_both_ways(m, f.pts, f.T, 5, std::max(0.3, p.inlier_mm), rest);
 	Pose Ti = f.T.inverse();
 	double ss = 0;
 	int in = 0;
@@ -905,7 +914,7 @@ void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, int face,
 		std::vector<std::pair<double, int>> turn;
 		for (int k = 0; k < 24; k++) {
 			Pose X = turned(f.T, 15.0 * k);
-			icp(m, f.pts.data(), n, coarse, X, 3, 1.5, 0.6, true, 0);
+			icp(m, f.pts.data(), n, coarse, X, 3, 1.5, 0.6, &m.faces[face], 0);
 			turn.push_back({ -soft_score(m, f.pts.data(), n, coarse, X, p.inlier_mm, true), k });
 		}
 		std::sort(turn.begin(), turn.end());
@@ -914,7 +923,7 @@ void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, int face,
 		for (size_t t = 0; t < 2 && t < turn.size(); t++)
 			for (int k = -1; k <= 1; k++) {
 				Pose X = turned(f.T, 15.0 * turn[t].second + 5.0 * k);
-				icp(m, f.pts.data(), n, step, X, 5, 1.5, std::max(0.3, p.inlier_mm), true, 0);
+				icp(m, f.pts.data(), n, step, X, 5, 1.5, std::max(0.3, p.inlier_mm), &m.faces[face], 0);
 				double sc = soft_score(m, f.pts.data(), n, step, X, p.inlier_mm, true);
 				if (sc > best_s) {
 					best_s = sc;
@@ -926,8 +935,8 @@ void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, int face,
 	/* the closest-sample grid first: its lateral slack widens the basin (after a yaw scan, which ran exact,
 	 * it would only blur the outline the scan found) */
 	if (!scanned)
-		icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), planar, -1);
-	polish(mt, mi, s, planar, found, f);
+		icp(m, f.pts.data(), n, 1, f.T, 6, 1.5, std::max(0.3, p.inlier_mm), rest_of(m, face), -1);
+	polish(mt, mi, s, face, found, f);
 }
 
 /* A detection's pose and fit statistics from a fine fit (its model, margin and ambiguity set). */
@@ -1032,7 +1041,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 	std::vector<char> active(all.size(), 1);
 	const double vox = s.voxel;
 	Found found;
-	std::vector<char> found_planar;
+	std::vector<int> found_face;
 	for (int round = 0; round < 16; round++) {
 		std::vector<int32_t> A;
 		for (size_t i = 0; i < all.size(); i++)
@@ -1084,7 +1093,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			size_t ncs = cs.size() / 3;
 			const double tau = std::max(1.0, 0.5 * vox);
 			for (Cand &c : nc) {
-				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, 4, 2 * vox, 1.5 * tau, c.planar, -1);
+				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, 4, 2 * vox, 1.5 * tau, rest_of(mt.models[c.model], c.face), -1);
 				c.score = soft_score(mt.models[c.model], cs.data(), ncs, 2, c.T, tau);
 				if (c.face >= 0)
 					c.score *= quick_view(mt.models[c.model].faces[c.face], s, c.T);
@@ -1098,7 +1107,8 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			while (!nc.empty() && nc.back().score < 0)
 				nc.pop_back();
 			for (Cand &c : nc) {
-				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, p.icp_iterations, 1.5 * tau, tau, c.planar, -1);
+				icp(mt.models[c.model], cs.data(), ncs, 2, c.T, p.icp_iterations, 1.5 * tau, tau,
+				    rest_of(mt.models[c.model], c.face), -1);
 				c.score = soft_score(mt.models[c.model], cs.data(), ncs, 1, c.T, tau);
 				/* rank by what the model explains and how much of its own top view the scan shows: a large
 				 * model over a small part explains every point but covers little */
@@ -1190,7 +1200,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			if (mine == 0 || shared < 0.5 * mine)
 				continue;
 			Pose T2 = c.T;
-			icp(cm, best.pts.data(), best.pts.size() / 3, 2, T2, 6, 1.5, std::max(0.3, p.inlier_mm), c.planar, -1);
+			icp(cm, best.pts.data(), best.pts.size() / 3, 2, T2, 6, 1.5, std::max(0.3, p.inlier_mm), rest_of(cm, c.face), -1);
 			if (c.model == cands[chosen].model && !distinct(bm, T2, best.T, 3 * M_PI / 180, 2.0))
 				continue;
 			/* a pose sunk into the pallet is no rival (a pin on its flat, rolled about its axis, fits the
@@ -1210,7 +1220,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 		out->dets.push_back(d);
 		out->scores.push_back(s1);
 		found.push_back({ cands[chosen].model, best.T });
-		found_planar.push_back(cands[chosen].planar);
+		found_face.push_back(cands[chosen].face);
 		if (n_expl == 0)
 			break;
 		for (size_t i = 0; i < all.size(); i++)
@@ -1231,7 +1241,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			const Model &m = mt.models[found[i].first];
 			f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 			drop_owned(mt, others, f.pts);
-			polish(mt, found[i].first, s, found_planar[i], others, f);
+			polish(mt, found[i].first, s, found_face[i], others, f);
 			if (f.rms <= p.max_rms_mm && f.inliers >= 50) {
 				found[i].second = f.T;
 				set_fit(mt, s, f, &out->dets[first + i]);

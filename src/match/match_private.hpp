@@ -82,6 +82,10 @@ struct RestFace {
 	double top_angle;   /* principal axis of the footprint in S, rad */
 	double aniso;       /* ratio of the footprint's principal extents (>= 1) */
 	double area;        /* supporting face area, mm^2 */
+	/* A line contact (a facet of a cylinder's side, the mesh's stand-in for a curve): the line's direction in M.
+	 * The facets only approximate where a round part settles, so the fit may roll it about the line. Zero for a
+	 * true face. */
+	Vec3 roll_M = Vec3::Zero();
 	/* top-view height map in S (cell = the matcher's voxel): for translation votes on fragments */
 	double mx0 = 0, my0 = 0, mcell = 1;
 	int mw = 0, mh = 0, mcells = 0;
@@ -257,14 +261,21 @@ inline bool explains_voxel(const Model &m, const Scene &s, const Pose &Ti, int32
 
 /* ICP (point-to-plane, Tukey-weighted, trimmed at a distance that shrinks from dmax0 to dmax1 over the
  * iterations) of points (Q, 3 floats each, every `step`-th of n) to the model; T is T_Q_M, updated in place.
- * planar: only yaw about z and x, y move (a part resting on the pallet). alpha >= 0: exact nearest samples
+ * rest: a part resting on that face moves by yaw about z and x, y only (roll: and rolls about a line contact,
+ * RestFace::roll_M); nullptr: all six degrees of freedom. alpha >= 0: exact nearest samples
  * (nearest_sample; else the grid's), and alpha > 0 adds point-to-point error of that weight at sharp edges. Returns the number of
  * correspondences of the last iteration. */
 int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
-	bool planar, double alpha);
+	const RestFace *rest, double alpha, bool roll = false);
 
-/* The final ICP, both ways (fit.cpp). */
-void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, bool planar);
+/* The final ICP, both ways (fit.cpp); a line contact may roll. */
+void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, const RestFace *rest);
+
+/* The resting face a pose came from (face >= 0), or nullptr for a free pose. */
+inline const RestFace *rest_of(const Model &m, int face)
+{
+	return face >= 0 ? &m.faces[(size_t)face] : nullptr;
+}
 
 /* Soft inlier score: sum over points of max(0, 1 - (d / tau)^2); d from the closest-sample grid, or with exact
  * the exact distance to a mesh model's surface (the grid's lateral slack blurs an outline by a millimetre). */

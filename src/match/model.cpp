@@ -579,6 +579,29 @@ static double inside_margin(const std::vector<Eigen::Vector2d> &h, double *area)
 	return m;
 }
 
+/* The width of a convex polygon (its smallest extent over its edges' normals), and the direction of the edge
+ * that gives it (the contact line's, for a thin one). */
+static double contact_width(const std::vector<Eigen::Vector2d> &h, Eigen::Vector2d *along)
+{
+	double best = 1e300;
+	*along = Eigen::Vector2d(1, 0);
+	for (size_t i = 0; i < h.size(); i++) {
+		Eigen::Vector2d e = h[(i + 1) % h.size()] - h[i];
+		double l = e.norm();
+		if (l < 1e-9)
+			continue;
+		e /= l;
+		double w = 0;
+		for (const Eigen::Vector2d &q : h)
+			w = std::max(w, std::fabs(e[0] * (q[1] - h[i][1]) - e[1] * (q[0] - h[i][0])));
+		if (w < best) {
+			best = w;
+			*along = e;
+		}
+	}
+	return h.size() < 3 ? 0 : best;
+}
+
 static void keep_best_faces(Model &m, size_t max_faces)
 {
 	std::stable_sort(m.faces.begin(), m.faces.end(),
@@ -682,12 +705,16 @@ int model_from_mesh(Model &m, const cl_mesh *mesh)
 				Vec3 q = T * V(i);
 				contact.push_back(Eigen::Vector2d(q[0], q[1]));
 			}
-		double carea = 0, margin = inside_margin(hull2(contact), &carea);
+		std::vector<Eigen::Vector2d> hull = hull2(contact);
+		double carea = 0, margin = inside_margin(hull, &carea);
 		if (margin <= 0)
 			continue;
 		RestFace f{};
 		f.T_S_M = T;
 		f.area = carea;
+		Eigen::Vector2d along;
+		if (contact_width(hull, &along) < 1.0) /* 1 mm: a 128-facet 16 mm cylinder's facets are 0.4 mm */
+			f.roll_M = T.R.transpose() * Vec3(along[0], along[1], 0);
 		m.faces.push_back(f);
 	}
 	keep_best_faces(m, 12);
