@@ -87,8 +87,10 @@ $(LIB): $(CORE_OBJ)
 define prog_rule
 $(BUILD)/$(1): $(patsubst %,$(BUILD)/%.o,$(wildcard tools/$(1)/*.c tools/$(1)/*.cpp src/$(1)/*.c)) $(LIB)
 	@echo "  LD    $$@"
-	$$(Q)$$(CXX) $$(LDFLAGS) $$^ $$(LDLIBS) -o $$@
+	$$(Q)$$(CXX) $$(LDFLAGS) $$^ $$(LDLIBS) $$(PROG_LDFLAGS_$(1)) -o $$@
 endef
+# cellsim bounds the fake camera thread's g_poll (tools/cellsim/camera.c): its own must be the one libaravis finds
+PROG_LDFLAGS_cellsim := -Wl,--export-dynamic-symbol=g_poll
 $(foreach p,$(filter-out bench,$(PROGS)),$(eval $(call prog_rule,$(p))))
 
 $(BUILD)/bench/%: $(BUILD)/tools/bench/%.c.o $(LIB)

@@ -10,6 +10,7 @@
 
 #include <arpa/inet.h>
 #include <arv.h>
+#include <dlfcn.h>
 #include <errno.h>
 #include <math.h>
 #include <netinet/in.h>
@@ -49,6 +50,35 @@ static struct {
 	double packet_loss;
 	pthread_mutex_t lock; /* start/stop from the control and Modbus threads */
 } cam = { .scene_version = -1, .dark_version = -1, .lock = PTHREAD_MUTEX_INITIALIZER };
+
+/* Aravis 0.8.26's fake camera waits for its next frame time in a loop around g_poll, its timeout computed as
+ * (next frame time - now) in unsigned arithmetic and capped at 100 ms: when the frame time passes between the
+ * loop's check and that computation (likely in the last millisecond, where it polls with timeout 0 again and
+ * again) the difference wraps and it sleeps 100 ms. About 1 % of frames at 100 fps came 110 ms late: an 11 mm
+ * stretch of the sweep unseen every second. A real camera runs on its own clock, so cellsim, whose camera it is,
+ * bounds that thread's poll by the time to its next frame (the executable's g_poll comes first in the lookup,
+ * Makefile: --export-dynamic-symbol). That thread is its only caller here (cellsim runs no GLib main loop). */
+gint g_poll(GPollFD *fds, guint nfds, gint timeout);
+static gint (*real_g_poll)(GPollFD *, guint, gint);
+static _Atomic(ArvFakeCamera *) poll_camera; /* the fake camera whose thread's polls are bounded */
+
+gint g_poll(GPollFD *fds, guint nfds, gint timeout)
+{
+	if (!real_g_poll)
+		real_g_poll = (gint(*)(GPollFD *, guint, gint))dlsym(RTLD_NEXT, "g_poll");
+	ArvFakeCamera *fc = atomic_load(&poll_camera);
+	guint32 period = 0;
+	if (fc && timeout > 0 && arv_fake_camera_get_acquisition_status(fc) &&
+	    arv_fake_camera_read_register(fc, ARV_FAKE_CAMERA_REGISTER_ACQUISITION_FRAME_PERIOD_US, &period) &&
+	    period > 0) {
+		guint64 to_next = arv_fake_camera_get_sleep_time_for_next_frame(fc, NULL); /* us, in (0, period] */
+		if (period - to_next < 1000)
+			timeout = 0; /* a frame time passed under a millisecond ago: that frame is due now */
+		else if ((to_next + 999) / 1000 < (guint64)timeout)
+			timeout = (gint)((to_next + 999) / 1000);
+	}
+	return real_g_poll(fds, nfds, timeout);
+}
 
 static double clock_s(clockid_t id)
 {
@@ -173,6 +203,7 @@ int camera_start(struct sim *s)
 				       (guint32)lround(1e6 / s->cfg.fps));
 	cam.fake = fc;
 	arv_fake_camera_set_fill_pattern(fc, fill, s);
+	atomic_store(&poll_camera, fc);
 	cam.packet_loss = s->cfg.packet_loss;
 	g_object_set(cam.gv, "gvsp-lost-ratio", cam.packet_loss, NULL);
 	atomic_store(&s->camera_running, 1);
@@ -187,6 +218,7 @@ void camera_stop(struct sim *s)
 {
 	pthread_mutex_lock(&cam.lock);
 	if (cam.gv) {
+		atomic_store(&poll_camera, NULL);
 		g_object_unref(cam.gv); /* joins the fake camera's threads and closes its sockets */
 		cam.gv = NULL;
 		cam.fake = NULL;
