@@ -201,3 +201,39 @@ int cl_triangulate_scan_rows(const cl_camera_model *cam, const cl_plane *pl, dou
 		return cl_errorf(-CL_ERANGE, "triangulate: the laser line on z = %g is not in front of the camera", z_P);
 	return fabs(ub[1] - ua[1]) > fabs(ub[0] - ua[0]) ? 1 : 0;
 }
+
+void cl_sweep_cover_init(cl_sweep_cover *c, const double start[3], const double end[3])
+{
+	memset(c, 0, sizeof *c);
+	double l = 0;
+	for (int k = 0; k < 3; k++) {
+		c->o[k] = start[k];
+		c->u[k] = end[k] - start[k];
+		l += c->u[k] * c->u[k];
+	}
+	c->length = sqrt(l);
+	for (int k = 0; k < 3 && c->length > 0; k++)
+		c->u[k] /= c->length;
+}
+
+void cl_sweep_cover_add(cl_sweep_cover *c, const cl_plane *pl)
+{
+	/* the plane n . x + d = 0 moved by s u: n . x + d - s (n . u) = 0, so s = (n . o + d) / (n . u) */
+	double nu = pl->n[0] * c->u[0] + pl->n[1] * c->u[1] + pl->n[2] * c->u[2];
+	if (fabs(nu) < 1e-6)
+		return;
+	double s = (pl->n[0] * c->o[0] + pl->n[1] * c->o[1] + pl->n[2] * c->o[2] + pl->d) / nu;
+	if (!isfinite(s))
+		return;
+	if (c->n == 0)
+		c->first = s;
+	else if (fabs(s - c->last) > c->max_gap)
+		c->max_gap = fabs(s - c->last);
+	c->last = s;
+	c->n++;
+}
+
+double cl_sweep_cover_gap(const cl_sweep_cover *c)
+{
+	return c->max_gap;
+}

@@ -261,6 +261,12 @@ static int jmatch_fn(json_t *rec, void *user)
 	return 0;
 }
 
+/* The scans whose clouds were used: a scan too sparse is redone (the daemon's "redone"), and that look counts once. */
+static int scans_used(struct cell *c)
+{
+	return journal_count(c, "scan", NULL) - test_count_lines(c->journal, "\"redone\":true");
+}
+
 /* Wait until the journal holds n records of a type. */
 static int journal_wait(struct cell *c, const char *type, int n, int timeout_ms)
 {
@@ -395,7 +401,7 @@ static void missed_pick_rescans_and_picks_where_it_lies(void **state)
 	/* a scan that missed a part also gets its one more look before any pick (a plate unfound, once in CI) */
 	int looks = test_count_lines(c.daemon.err_path, "rescanning the pallet once before skipping");
 	assert_true(looks <= 1);
-	assert_int_equal(journal_count(&c, "scan", NULL), 1 + rescans + looks);
+	assert_int_equal(scans_used(&c), 1 + rescans + looks);
 	assert_int_equal(journal_count(&c, "skipped", NULL), 0);
 	assert_int_equal((int)json_integer_value(json_object_get(sum, "placed")), 3);
 	assert_int_equal(placed_ok, 3);
@@ -449,7 +455,7 @@ static void missing_part_looked_for_once_then_skipped(void **state)
 	json_t *r = stop_sim_report(&c);
 	int placed_ok = 0;
 	journal_count(&c, "placed", &placed_ok);
-	int scans = journal_count(&c, "scan", NULL), skipped = journal_count(&c, "skipped", NULL);
+	int scans = scans_used(&c), skipped = journal_count(&c, "skipped", NULL);
 	fprintf(stderr, "no pin on the pallet: %d scans, %d placed, %d skipped\n", scans, placed_ok, skipped);
 	assert_int_equal(test_count_lines(c.daemon.err_path, "rescanning the pallet once before skipping"), 1);
 	assert_int_equal(scans, 2);
@@ -543,6 +549,54 @@ static void camera_stopped_mid_sweep_rescans(void **state)
 	json_t *r = stop_sim_report(&c);
 	assert_true(journal_count(&c, "scan", NULL) >= 2); /* the broken one, then the rescan */
 	assert_true(test_count_lines(c.daemon.err_path, "rescanning once") >= 1);
+	assert_no_double_place(r);
+	json_decref(r);
+}
+
+/* The scans' records: how sparse each was and how fast it swept. */
+struct jscans {
+	int n;
+	double gap[4], speed[4];
+	bool sparse[4];
+};
+
+static int jscans_fn(json_t *rec, void *user)
+{
+	struct jscans *j = user;
+	if (!strcmp(json_string_value(json_object_get(rec, "type")), "scan") && j->n < 4) {
+		j->gap[j->n] = json_number_value(json_object_get(rec, "max_gap_mm"));
+		j->speed[j->n] = json_number_value(json_object_get(rec, "speed_mm_s"));
+		j->sparse[j->n] = json_is_true(json_object_get(rec, "sparse"));
+		j->n++;
+	}
+	return 0;
+}
+
+/* The camera keeps a quarter of its rate during the first sweep (a saturated link): ~4 mm between profiles. The
+ * daemon must not match that scan as if it were whole: it rescans, slower, and places everything from that. */
+static void slow_camera_rescans_slower(void **state)
+{
+	(void)state;
+	SKIP_WITHOUT_PROGRAMS();
+	static struct cell c; /* static: the teardown stops its processes after the test returns */
+	cell_init(&c, "slowcam");
+	start_sim(&c, 11, "camera_slow");
+	start_daemon(&c, 1, NULL);
+	assert_int_equal(daemon_wait(&c, 120000), 0);
+	json_t *r = stop_sim_report(&c);
+	struct jscans js = { 0 };
+	cl_journal_read(c.journal, jscans_fn, &js, NULL);
+	fprintf(stderr, "slow camera: %d scans:", js.n);
+	for (int i = 0; i < js.n; i++)
+		fprintf(stderr, " %.2f mm gap at %.0f mm/s%s", js.gap[i], js.speed[i], js.sparse[i] ? " (sparse)" : "");
+	fprintf(stderr, "\n");
+	assert_int_equal(js.n, 2);
+	assert_true(js.sparse[0] && js.gap[0] > 3.0 && js.speed[0] == 100.0);
+	assert_true(!js.sparse[1] && js.gap[1] <= 3.0 && js.speed[1] < 0.9 * js.speed[0]);
+	assert_true(test_count_lines(c.daemon.err_path, "scan too sparse") == 1);
+	json_t *sum = json_object_get(r, "summary");
+	assert_int_equal(json_integer_value(json_object_get(sum, "placed")), 3);
+	assert_int_equal(journal_count(&c, "alarm", NULL), 0);
 	assert_no_double_place(r);
 	json_decref(r);
 }
@@ -691,6 +745,7 @@ int main(void)
 		cmocka_unit_test_teardown(first_step_missing_keeps_its_scan, teardown),
 		cmocka_unit_test_teardown(modbus_dropped_mid_cycle_resumes, teardown),
 		cmocka_unit_test_teardown(camera_stopped_mid_sweep_rescans, teardown),
+		cmocka_unit_test_teardown(slow_camera_rescans_slower, teardown),
 		cmocka_unit_test_teardown(vacuum_lost_in_transfer_alarms, teardown),
 		cmocka_unit_test_teardown(killed_and_restarted_continues_from_journal, teardown),
 		cmocka_unit_test_teardown(bad_recipe_on_sighup_is_rejected, teardown),

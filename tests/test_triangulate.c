@@ -342,6 +342,34 @@ static void which_way_to_scan(void **state)
 	assert_non_null(strstr(cl_err_msg(), "parallel"));
 }
 
+/* The sweep's coverage from the profiles' planes: the flange moves along x, the laser plane with it. */
+static void sweep_coverage(void **state)
+{
+	(void)state;
+	double a[3] = { -200, 130, 300 }, b[3] = { 100, 130, 300 };
+	cl_sweep_cover c;
+	cl_sweep_cover_init(&c, a, b);
+	assert_true(fabs(c.length - 300) < 1e-9);
+	assert_true(cl_sweep_cover_gap(&c) == 0);
+	int a0 = n_alloc;
+	/* a frame every mm, then 7 frames lost (an 8 mm stretch), then every mm again */
+	for (double x = -200; x <= 100; x += 1) {
+		if (x > -50 && x < -42)
+			continue;
+		cl_tf T = T_P_L_at(x);
+		cl_plane pl = cl_plane_from_tf(&T);
+		cl_sweep_cover_add(&c, &pl);
+	}
+	assert_int_equal(n_alloc, a0); /* the loop's side: nothing allocated */
+	assert_int_equal(c.n, 294);
+	assert_true(fabs(cl_sweep_cover_gap(&c) - 8) < 1e-6);
+	assert_true(fabs(fabs(c.last - c.first) - 300) < 1e-6);
+	/* a plane along the sweep is no profile of it */
+	cl_plane along = { .n = { 0, 1, 0 }, .d = -130 };
+	cl_sweep_cover_add(&c, &along);
+	assert_int_equal(c.n, 294);
+}
+
 static void params_from_config(void **state)
 {
 	(void)state;
@@ -377,6 +405,7 @@ int main(void)
 		cmocka_unit_test(round_trip_along_columns),
 		cmocka_unit_test(rejections_are_counted),
 		cmocka_unit_test(which_way_to_scan),
+		cmocka_unit_test(sweep_coverage),
 		cmocka_unit_test(params_from_config),
 	};
 	return cmocka_run_group_tests(tests, NULL, NULL);

@@ -104,6 +104,31 @@ int cl_triangulate_scan_rows(const cl_camera_model *cam, const cl_plane *laser_P
 int cl_triangulate_profile(const cl_camera_model *cam, const cl_triangulate_params *params,
 			   const cl_plane *laser_P, const cl_profile *in, cl_profile3d *out);
 
+/* How well a sweep's profiles cover it: the laser plane moves with the flange by translation along the sweep, so
+ * each profile's plane says how far the sweep had come when its frame was taken. A camera that delivers fewer
+ * frames than its rate (a loaded link, lost frames) leaves stretches of the pallet unseen, which split parts into
+ * pieces the matcher may fit wrongly: the daemon rescans slower. No allocation: the acquisition's profiles are
+ * added one by one, in time order. */
+typedef struct cl_sweep_cover {
+	double o[3], u[3]; /* a point on the sweep's line and its unit direction, in the planes' frame */
+	double length;     /* the sweep's travel, mm */
+	double first, last; /* where the first and the last profile were along the sweep, mm (from any origin) */
+	double max_gap;    /* the largest travel between two consecutive profiles, mm */
+	uint64_t n;        /* profiles added */
+} cl_sweep_cover;
+
+/* A sweep from start to end (3 numbers each, the flange's positions in the planes' frame). */
+void cl_sweep_cover_init(cl_sweep_cover *c, const double start[3], const double end[3]);
+
+/* One more profile's laser plane (add only profiles that saw the line: one that saw nothing covers nothing). A
+ * plane parallel to the sweep (it cannot sweep anything) is ignored. */
+void cl_sweep_cover_add(cl_sweep_cover *c, const cl_plane *laser);
+
+/* The longest stretch of the sweep between two consecutive profiles, mm (0 with fewer than two). Its ends are
+ * not judged: there the line may fall off the pallet, and frames that stop early are the camera's fault, which
+ * the daemon tells by their times. */
+double cl_sweep_cover_gap(const cl_sweep_cover *c);
+
 #ifdef __cplusplus
 }
 #endif

@@ -193,6 +193,8 @@ static void drain_ring(struct daemon *d)
 				cl_cloud_push(&d->cloud, xyz, NULL);
 			}
 		d->times.frames++;
+		if (p->n > 0)
+			cl_sweep_cover_add(&d->times.cover, &p->laser_P);
 		if (p->t_ns > d->times.last_profile_ns)
 			d->times.last_profile_ns = p->t_ns;
 		d->last_plane = p->laser_P;
@@ -216,6 +218,10 @@ static void start_scan(struct daemon *d)
 	d->times.frames = 0;
 	d->times.last_profile_ns = 0;
 	memset(&d->times.dropped, 0, sizeof d->times.dropped);
+	double a_P[3] = { d->sweep_start[0], d->sweep_start[1], d->sweep_height },
+	       b_P[3] = { d->sweep_end[0], d->sweep_end[1], d->sweep_height };
+	cl_sweep_cover_init(&d->times.cover, a_P, b_P);
+	d->times.no_pose_at_start = atomic_load(&d->acq.c.no_pose) + atomic_load(&d->acq.c.pose_late);
 	acq_stream_for(&d->acq, 10000); /* the camera starts while the robot goes to the sweep's start */
 	d->times.camera_frames_at_goto = atomic_load(&d->acq.c.frames);
 	cl_tf a = cycle_sweep_pose(d, d->sweep_start);
@@ -227,6 +233,7 @@ static void start_scan(struct daemon *d)
 static void rescan_pallet(struct daemon *d)
 {
 	d->rescans = 0;
+	d->sparse_redone = false;
 	start_scan(d);
 }
 
@@ -708,6 +715,8 @@ void cycle_tick(struct daemon *d)
 		d->times.t_begin = now;
 		d->times.extract_ms = (double)atomic_load(&d->acq.c.extract_ns) / 1e6; /* the counter's value now */
 		d->rescans = 0;
+		d->sparse_redone = false;
+		d->scan_speed = d->sweep_speed;
 		jrec(d, "cycle_begin", json_pack("{s:s, s:s}", "recipe", d->recipe->name, "pallet", d->pallet));
 		start_scan(d);
 		break;
@@ -728,7 +737,7 @@ void cycle_tick(struct daemon *d)
 			cl_tf a = cycle_sweep_pose(d, d->sweep_start), b = cycle_sweep_pose(d, d->sweep_end);
 			cycle_sweep_line(d, &a, &b);
 			set_state(d, ST_SCAN_SWEEP);
-			send_move(d, CL_CMD_SWEEP, &a, &b, d->sweep_speed);
+			send_move(d, CL_CMD_SWEEP, &a, &b, d->scan_speed);
 		}
 		break;
 	case ST_SCAN_SWEEP:
@@ -763,15 +772,23 @@ void cycle_tick(struct daemon *d)
 			if (camera_trouble)
 				atomic_store(&d->acq.reopen_request, true);
 			double sweep_s = (double)(d->times.t_sweep_end - d->times.t_sweep_start) / 1e9;
+			double gap = cl_sweep_cover_gap(&d->times.cover);
+			bool sparse = !camera_trouble && d->times.frames > 0 && gap > d->max_profile_gap_mm;
+			bool redo = sparse && !d->sparse_redone; /* once a look: see below */
 			const cl_tri_counts *dr = &d->times.dropped;
-			cl_info("cycle %llu: sweep %.2f s, %llu profiles, %zu points (dropped: %u no line, %u invalid, %u grazing, "
-				"%u outside the workspace; %llu frames without a pose)%s",
-				(unsigned long long)d->cycle, sweep_s, (unsigned long long)d->times.frames, d->cloud.n, dr->no_line,
-				dr->invalid, dr->grazing, dr->outside,
-				(unsigned long long)(atomic_load(&d->acq.c.no_pose) + atomic_load(&d->acq.c.pose_late)),
+			cl_info("cycle %llu: sweep %.2f s at %.0f mm/s, %llu profiles (largest gap %.2f mm, span %.1f of %.1f mm), "
+				"%zu points (dropped: %u no line, %u invalid, %u grazing, %u outside the workspace; %llu frames "
+				"without a pose)%s",
+				(unsigned long long)d->cycle, sweep_s, d->scan_speed, (unsigned long long)d->times.frames,
+				d->times.cover.max_gap, fabs(d->times.cover.last - d->times.cover.first), d->times.cover.length,
+				d->cloud.n, dr->no_line, dr->invalid, dr->grazing, dr->outside,
+				(unsigned long long)(atomic_load(&d->acq.c.no_pose) + atomic_load(&d->acq.c.pose_late) -
+						     d->times.no_pose_at_start),
 				camera_trouble ? ", camera lost during it" : "");
-			jrec(d, "scan", json_pack("{s:I, s:I, s:b, s:i}", "profiles", (json_int_t)d->times.frames, "points",
-						  (json_int_t)d->cloud.n, "camera_lost", camera_trouble, "rescan", d->rescans));
+			jrec(d, "scan", json_pack("{s:I, s:I, s:f, s:f, s:b, s:b, s:b, s:i}", "profiles",
+						  (json_int_t)d->times.frames, "points", (json_int_t)d->cloud.n, "max_gap_mm", gap,
+						  "speed_mm_s", d->scan_speed, "camera_lost", camera_trouble, "sparse", sparse,
+						  "redone", redo, "rescan", d->rescans));
 			if (camera_trouble || d->times.frames == 0) {
 				if (d->rescans++ < 1) {
 					cl_warn("cycle %llu: scan incomplete (camera lost mid-sweep): rescanning once",
@@ -782,6 +799,28 @@ void cycle_tick(struct daemon *d)
 				}
 				break;
 			}
+			if (redo) {
+				/* A stretch of the pallet unseen (frames lost, or slower than the sweep needs): parts seen in
+				 * slices fall apart and fit wrongly. Once more; slower when the frames came too slowly on
+				 * average (a saturated link: the rest of the cycle at that speed, so that the rate this scan
+				 * had leaves half the limit), at the same speed after a one-off hole. */
+				const cl_sweep_cover *cv = &d->times.cover;
+				double pitch = cv->n > 1 ? fabs(cv->last - cv->first) / (double)(cv->n - 1) : gap;
+				double v = d->scan_speed * fmin(1.0, 0.5 * d->max_profile_gap_mm / pitch);
+				if (v < d->sweep_speed / 10)
+					v = d->sweep_speed / 10;
+				cl_warn("cycle %llu: scan too sparse (a %.2f mm stretch unseen, limit %.2f; %llu profiles, %.2f mm "
+					"apart on average): rescanning at %.0f mm/s",
+					(unsigned long long)d->cycle, gap, d->max_profile_gap_mm, (unsigned long long)d->times.frames,
+					pitch, v);
+				d->scan_speed = v;
+				d->sparse_redone = true;
+				start_scan(d);
+				break;
+			}
+			if (sparse) /* twice: the matcher's own checks (coverage, ambiguity) judge what it saw */
+				cl_warn("cycle %llu: the rescan is too sparse as well (a %.2f mm stretch unseen): matching it as it is",
+					(unsigned long long)d->cycle, gap);
 		}
 		d->times.points = d->cloud.n;
 		if (d->scan_dir[0]) {

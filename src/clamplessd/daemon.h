@@ -123,6 +123,8 @@ struct cycle_times {
 	uint64_t camera_frames_at_goto; /* the camera's frame count when the scan was asked for */
 	uint64_t frames, points;
 	cl_tri_counts dropped; /* why profile entries gave no point, summed over the scan */
+	cl_sweep_cover cover;  /* how the scan's profiles cover its sweep */
+	uint64_t no_pose_at_start; /* the acquisition's frames-without-a-pose count when the scan began */
 };
 
 #define MAX_PARTS 64
@@ -161,6 +163,8 @@ struct daemon {
 
 	/* configuration of the cycle */
 	double sweep_height, sweep_start[2], sweep_end[2], sweep_yaw, sweep_speed, move_speed, approach_speed;
+	double scan_speed;         /* this cycle's sweep speed: sweep_speed, lowered after a scan too sparse */
+	double max_profile_gap_mm; /* daemon.max_profile_gap_mm: a scan with a longer stretch unseen is rescanned */
 	int vacuum_timeout_ms, settle_ms, motion_timeout_ms;
 	int max_cycles;       /* stop after this many cycles (0: run forever) */
 	double alarm_reset_s; /* leave ALARM by itself after this long (0: wait for a person) */
@@ -174,6 +178,7 @@ struct daemon {
 	char pallet[64];
 	bool cycle_open;
 	int rescans;
+	bool sparse_redone; /* this look at the pallet was already redone for a scan too sparse */
 	int scans_in_cycle; /* this cycle's scans so far (each rescan counts) */
 	struct cl_cell_status st;
 	bool st_valid;

@@ -119,7 +119,7 @@ static int load_settings(struct daemon *d)
 	static const char *const known[] = { "recipe", "journal", "cycles", "poll_ms", "settle_ms", "vacuum_timeout_ms",
 					      "motion_timeout_ms", "move_speed_mm_s", "approach_speed_mm_s", "ring_slots",
 					      "rt_priority", "mlockall", "alarm_reset_s", "pose_wait_ms", "scan_dir", "ctl_socket", "pose_time", "camera_between_scans",
-					      "ctl_group", "match_during_sweep", "pose_source", NULL };
+					      "ctl_group", "match_during_sweep", "pose_source", "max_profile_gap_mm", NULL };
 	int rc;
 	if ((rc = cl_config_check_keys(d->cfg, "daemon", known)) < 0)
 		return rc;
@@ -150,6 +150,9 @@ static int load_settings(struct daemon *d)
 	    (rc = cl_config_double(d->cfg, "daemon.approach_speed_mm_s", 150, 1, 5000, &d->approach_speed)) < 0 ||
 	    (rc = cl_config_double(d->cfg, "daemon.alarm_reset_s", 0, 0, 86400, &d->alarm_reset_s)) < 0)
 		return rc;
+	if ((rc = cl_config_double(d->cfg, "daemon.max_profile_gap_mm", 3.0, 0.1, 1000, &d->max_profile_gap_mm)) < 0)
+		return rc;
+	d->scan_speed = d->sweep_speed;
 	if ((rc = cl_config_int(d->cfg, "daemon.settle_ms", 150, 0, 10000, &v)) < 0)
 		return rc;
 	d->settle_ms = (int)v;

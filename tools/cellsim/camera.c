@@ -157,6 +157,15 @@ static void fill(ArvBuffer *buffer, void *data, guint32 exposure_us, guint32 gai
 	}
 	if (laser)
 		atomic_fetch_add(&s->frames_laser, 1);
+	guint32 period_us = 0;
+	if (!cam.fake || !arv_fake_camera_read_register(cam.fake, ARV_FAKE_CAMERA_REGISTER_ACQUISITION_FRAME_PERIOD_US,
+							 &period_us) || !period_us)
+		period_us = (guint32)(1e6 / s->cfg.fps);
+	if (atomic_load(&s->camera_slow_now)) {
+		/* a saturated link: this frame holds the camera three periods more (the next comes on the fourth) */
+		struct timespec ts = { 0, (long)period_us * 3000L };
+		nanosleep(&ts, NULL);
+	}
 	double ms = (clock_s(CLOCK_MONOTONIC) - t_start) * 1e3;
 	pthread_mutex_lock(&s->lock);
 	s->render_ms_sum += ms;
@@ -164,10 +173,6 @@ static void fill(ArvBuffer *buffer, void *data, guint32 exposure_us, guint32 gai
 		s->render_ms_max = ms;
 	pthread_mutex_unlock(&s->lock);
 	/* late: longer than the frame period the client asked for (AcquisitionFrameRate), or ours */
-	guint32 period_us = 0;
-	if (!cam.fake || !arv_fake_camera_read_register(cam.fake, ARV_FAKE_CAMERA_REGISTER_ACQUISITION_FRAME_PERIOD_US,
-							 &period_us) || !period_us)
-		period_us = (guint32)(1e6 / s->cfg.fps);
 	if (ms * 1e3 > period_us)
 		atomic_fetch_add(&s->frames_late, 1);
 }

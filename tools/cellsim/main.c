@@ -26,7 +26,8 @@ static void usage(FILE *f)
 		"  --truth FILE      write the true part poses of the pallet at the stop here (rewritten per pallet)\n"
 		"  --report FILE     at exit, the picks and places with their errors, as JSON\n"
 		"  --control PATH    a Unix socket taking fault commands at run time (docs/cellsim.md)\n"
-		"  --fault NAME      switch a fault on from the start: stall, vacuum_loss, camera_stop_mid_sweep, estop\n"
+		"  --fault NAME      switch a fault on from the start: stall, vacuum_loss, camera_stop_mid_sweep, estop,\n"
+		"                    nudge, camera_slow\n"
 		"  --no-camera       no GigE Vision camera (Modbus only)\n"
 		"  --can-fd N        send the CAN position stream (docs/can.md) on inherited datagram socket N\n"
 		"  --set KEY=VALUE   override a configuration key (sim.render.noise_sigma=0, sim.laser_always_on=true)\n"
@@ -142,9 +143,11 @@ int main(int argc, char **argv)
 			: !strcmp(faults[i], "vacuum_loss") ? &s.faults.vacuum_loss
 			: !strcmp(faults[i], "camera_stop_mid_sweep") ? &s.faults.camera_stop_mid_sweep
 			: !strcmp(faults[i], "estop") ? &s.faults.estop
-			: !strcmp(faults[i], "nudge") ? &s.faults.nudge : NULL;
+			: !strcmp(faults[i], "nudge") ? &s.faults.nudge
+			: !strcmp(faults[i], "camera_slow") ? &s.faults.camera_slow : NULL;
 		if (!f) {
-			cl_errorf(-CL_EINVAL, "--fault: unknown fault '%s' (stall, vacuum_loss, camera_stop_mid_sweep, estop, nudge)",
+			cl_errorf(-CL_EINVAL, "--fault: unknown fault '%s' (stall, vacuum_loss, camera_stop_mid_sweep, estop, nudge, "
+				  "camera_slow)",
 				  faults[i]);
 			goto err_sim;
 		}

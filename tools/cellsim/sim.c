@@ -45,7 +45,8 @@ static int read_config(struct sim *s, const cl_config *cfg)
 	static const char *const robot_keys[] = { "speed_max_mm_s", "rot_speed_deg_s", "approach_speed_mm_s",
 						  "reach_mm", "home", NULL };
 	static const char *const conv_keys[] = { "leave_s", "transfer_s", NULL };
-	static const char *const fault_keys[] = { "stall", "vacuum_loss", "camera_stop_mid_sweep", "estop", "nudge", NULL };
+	static const char *const fault_keys[] = { "stall", "vacuum_loss", "camera_stop_mid_sweep", "estop", "nudge",
+						  "camera_slow", NULL };
 	struct sim_config *c = &s->cfg;
 	int r;
 	if ((r = cl_config_check_keys(cfg, "sim", sim_keys)) < 0 || (r = cl_config_check_keys(cfg, "sim.camera", cam_keys)) < 0 ||
@@ -106,6 +107,7 @@ static int read_config(struct sim *s, const cl_config *cfg)
 		{ "sim.faults.camera_stop_mid_sweep", &s->faults.camera_stop_mid_sweep },
 		{ "sim.faults.estop", &s->faults.estop },
 		{ "sim.faults.nudge", &s->faults.nudge },
+		{ "sim.faults.camera_slow", &s->faults.camera_slow },
 	};
 	for (size_t i = 0; i < sizeof fk / sizeof fk[0]; i++) {
 		if ((r = cl_config_bool(cfg, fk[i].key, *fk[i].dst, &b)) < 0)
@@ -724,12 +726,19 @@ void sim_update(struct sim *s, double now)
 			atomic_store(&s->camera_stop_request, 1);
 			cl_warn("cellsim: camera stopped mid-sweep (fault switch)");
 		}
+		if (s->faults.camera_slow && s->mo.code == CL_CMD_SWEEP) {
+			s->faults.camera_slow = false; /* one sweep */
+			atomic_store(&s->camera_slow_now, 1);
+			cl_warn("cellsim: camera slowed to a quarter of its rate for this sweep (fault switch)");
+		}
 		(void)t_start;
 	}
 	/* a motion finishing */
 	if (s->mo.active && s->stall_at < 0 && now >= s->mo.seg[s->mo.n_seg - 1].t1) {
 		s->pose = s->mo.seg[s->mo.n_seg - 1].b;
 		s->mo.active = false;
+		if (s->mo.code == CL_CMD_SWEEP)
+			atomic_store(&s->camera_slow_now, 0);
 		s->done_seq = s->mo.seq;
 		s->state = CL_STATE_DONE;
 	}
@@ -970,6 +979,9 @@ void sim_control(struct sim *s, const char *line, char *out, size_t n)
 	} else if (!strcmp(cmd, "camera_stop") && (!strcmp(arg, "mid_sweep") || !strcmp(arg, "off"))) {
 		s->faults.camera_stop_mid_sweep = !strcmp(arg, "mid_sweep");
 		snprintf(out, n, "ok camera_stop %s\n", arg);
+	} else if (!strcmp(cmd, "camera_slow") && onoff(arg, &b) == 0) {
+		s->faults.camera_slow = b;
+		snprintf(out, n, "ok camera_slow %s\n", b ? "armed" : "off");
 	} else if (!strcmp(cmd, "nudge") && onoff(arg, &b) == 0) {
 		s->faults.nudge = b;
 		snprintf(out, n, "ok nudge %s\n", b ? "armed" : "off");
@@ -991,7 +1003,7 @@ void sim_control(struct sim *s, const char *line, char *out, size_t n)
 			 T.t[2], atomic_load(&s->frames), atomic_load(&s->camera_running) ? "running" : "stopped");
 	} else {
 		snprintf(out, n, "error unknown command '%s' (stall on|off, vacuum_loss on|off, camera_stop now|mid_sweep|off, "
-			 "camera_start, packet_loss R, drop_modbus [ms], estop on|off, nudge on|off, status)\n", line);
+			 "camera_start, camera_slow on|off, packet_loss R, drop_modbus [ms], estop on|off, nudge on|off, status)\n", line);
 	}
 	pthread_mutex_unlock(&s->lock);
 }

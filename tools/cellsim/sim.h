@@ -59,6 +59,7 @@ struct faults {
 	bool camera_stop_mid_sweep; /* the camera stops half-way through the next sweep */
 	bool estop;             /* emergency stop pressed */
 	bool nudge;             /* the next pick slips: the part under the cup slides 5 mm, turns 4 deg, is not picked */
+	bool camera_slow;       /* during the next sweep the camera keeps a quarter of its frame rate */
 	double drop_modbus_until; /* sim seconds: connections are closed and refused until then */
 	int drop_modbus_now;    /* pending: close every connection at once */
 };
@@ -141,6 +142,7 @@ struct sim {
 	/* camera */
 	atomic_int camera_running;
 	atomic_int camera_stop_request;  /* set under lock, acted on outside it */
+	atomic_int camera_slow_now;      /* the camera_slow fault's sweep is on: each frame takes four periods */
 	atomic_ulong frames, frames_late, frames_laser;
 	double render_ms_sum, render_ms_max;
 
