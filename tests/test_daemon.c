@@ -182,6 +182,18 @@ static json_t *stop_sim_report(struct cell *c)
 	return r;
 }
 
+/* The common test: one cycle on the test pallet (scene: NULL for scene_three.json) with a cellsim fault (or NULL),
+ * the daemon left to finish it; cellsim's report. */
+static json_t *one_cycle(struct cell *c, const char *name, const char *scene, const char *fault)
+{
+	cell_init(c, name);
+	c->scene = scene;
+	start_sim(c, 11, fault);
+	start_daemon(c, 1, NULL);
+	assert_int_equal(daemon_wait(c, 120000), 0);
+	return stop_sim_report(c);
+}
+
 static int events(json_t *report, const char *kind)
 {
 	json_t *ev = json_object_get(report, "events"), *e;
@@ -292,11 +304,7 @@ static void full_cycle_places_within_tolerance(void **state)
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
 	static struct cell c; /* static: the teardown stops its processes after the test returns */
-	cell_init(&c, "full");
-	start_sim(&c, 11, NULL);
-	start_daemon(&c, 1, NULL);
-	assert_int_equal(daemon_wait(&c, 90000), 0);
-	json_t *r = stop_sim_report(&c);
+	json_t *r = one_cycle(&c, "full", NULL, NULL);
 	int placed_ok = 0;
 	assert_int_equal(journal_count(&c, "cycle_end", NULL), 1);
 	journal_count(&c, "placed", &placed_ok);
@@ -380,11 +388,7 @@ static void missed_pick_rescans_and_picks_where_it_lies(void **state)
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
 	static struct cell c; /* static: the teardown stops its processes after the test returns */
-	cell_init(&c, "nudge");
-	start_sim(&c, 11, "nudge");
-	start_daemon(&c, 1, NULL);
-	assert_int_equal(daemon_wait(&c, 120000), 0);
-	json_t *r = stop_sim_report(&c);
+	json_t *r = one_cycle(&c, "nudge", NULL, "nudge");
 	int picked_ok = 0, placed_ok = 0;
 	int picks = journal_count(&c, "picked", &picked_ok);
 	journal_count(&c, "placed", &placed_ok);
@@ -447,12 +451,7 @@ static void missing_part_looked_for_once_then_skipped(void **state)
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
 	static struct cell c; /* static: the teardown stops its processes after the test returns */
-	cell_init(&c, "nopin");
-	c.scene = "tests/data/scene_no_pin.json";
-	start_sim(&c, 11, NULL);
-	start_daemon(&c, 1, NULL);
-	assert_int_equal(daemon_wait(&c, 120000), 0);
-	json_t *r = stop_sim_report(&c);
+	json_t *r = one_cycle(&c, "nopin", "tests/data/scene_no_pin.json", NULL);
 	int placed_ok = 0;
 	journal_count(&c, "placed", &placed_ok);
 	int scans = scans_used(&c), skipped = journal_count(&c, "skipped", NULL);
@@ -579,11 +578,7 @@ static void slow_camera_rescans_slower(void **state)
 	(void)state;
 	SKIP_WITHOUT_PROGRAMS();
 	static struct cell c; /* static: the teardown stops its processes after the test returns */
-	cell_init(&c, "slowcam");
-	start_sim(&c, 11, "camera_slow");
-	start_daemon(&c, 1, NULL);
-	assert_int_equal(daemon_wait(&c, 120000), 0);
-	json_t *r = stop_sim_report(&c);
+	json_t *r = one_cycle(&c, "slowcam", NULL, "camera_slow");
 	struct jscans js = { 0 };
 	cl_journal_read(c.journal, jscans_fn, &js, NULL);
 	fprintf(stderr, "slow camera: %d scans:", js.n);

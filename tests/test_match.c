@@ -519,8 +519,8 @@ static void split_by_occlusion(void **state)
 
 /* One part of cellsim's pallet in a clamplessd scan, cropped (tests/data/scan_*.ply), matched against the shipped
  * models: a single detection within tolerance of cellsim's truth (x, y, z, yaw). */
-static void expect_one_from_scan(const char *ply, const char *model, const double truth_xyz_yaw[4], double tol_mm,
-				 double tol_deg)
+/* A matcher with the shipped models and symmetries: plate 0, bracket 1, pin 2 (config/recipes/demo.json). */
+static cl_match *shipped_matcher(void)
 {
 	cl_match_params p;
 	cl_match_params_default(&p);
@@ -535,6 +535,13 @@ static void expect_one_from_scan(const char *ply, const char *model, const doubl
 	assert_int_equal(cl_match_symmetry_parse("z:2", &sym, store), 0);
 	if (cl_match_add_file(m, "pin", "config/models/pin.stl", &sym) < 0)
 		fail_msg("%s", cl_err_msg());
+	return m;
+}
+
+static void expect_one_from_scan(const char *ply, const char *model, const double truth_xyz_yaw[4], double tol_mm,
+				 double tol_deg)
+{
+	cl_match *m = shipped_matcher();
 	int mi = !strcmp(model, "plate") ? 0 : !strcmp(model, "bracket") ? 1 : 2;
 	cl_cloud c;
 	if (cl_cloud_read_ply(ply, &c) < 0)
@@ -583,14 +590,7 @@ static void lying_pin_rolls_to_its_flat(void **state)
 	cl_mesh pin;
 	if (cl_mesh_read("config/models/pin.stl", &pin) < 0)
 		fail_msg("%s", cl_err_msg());
-	cl_match_params p;
-	cl_match_params_default(&p);
-	cl_match *m;
-	assert_int_equal(cl_match_create(&p, &m), 0);
-	double store[64][9];
-	cl_match_symmetry sym;
-	assert_int_equal(cl_match_symmetry_parse("z:2", &sym, store), 0);
-	assert_int_equal(cl_match_add_mesh(m, "pin", &pin, &sym), 0);
+	cl_match *m = shipped_matcher();
 	for (int k = 0; k < 3; k++) {
 		const double yaw[3] = { 70, -25, 160 };
 		part pt = { &pin, rest(yaw[k], 150 + 40 * k, 120) };
@@ -601,7 +601,8 @@ static void lying_pin_rolls_to_its_flat(void **state)
 		cl_match_result r;
 		assert_int_equal(cl_match_run(m, &c, &r), 0);
 		assert_int_equal(r.n_detections, 1);
-		expect_pose(m, &r, 0, &pt.T_P_M, 0.1, 0.3);
+		assert_int_equal(r.detections[0].model, 2);
+		expect_pose(m, &r, 2, &pt.T_P_M, 0.1, 0.3);
 		cl_match_result_finish(&r);
 		cl_cloud_finish(&c);
 	}
