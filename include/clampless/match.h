@@ -63,6 +63,10 @@ typedef struct cl_match_params {
 
 void cl_match_params_default(cl_match_params *p);
 
+/* The clustering radius these parameters give (cluster_radius_mm, or 1.5 voxels when it is 0): surfaces farther
+ * apart than this are separate clusters, so a scan with a longer stretch unseen cuts parts in pieces. */
+double cl_match_cluster_radius(const cl_match_params *p);
+
 /* A model's symmetries: rotations R (row-major, in M, about the point `center` of M) such that the model
  * rotated by R is the same solid; identity is implied. `continuous` adds every rotation about `axis` (through
  * `center`, unit or not). Of all equivalent poses T_P_M * S the matcher reports the one whose rotation is

@@ -150,7 +150,9 @@ static int load_settings(struct daemon *d)
 	    (rc = cl_config_double(d->cfg, "daemon.approach_speed_mm_s", 150, 1, 5000, &d->approach_speed)) < 0 ||
 	    (rc = cl_config_double(d->cfg, "daemon.alarm_reset_s", 0, 0, 86400, &d->alarm_reset_s)) < 0)
 		return rc;
-	if ((rc = cl_config_double(d->cfg, "daemon.max_profile_gap_mm", 3.0, 0.1, 1000, &d->max_profile_gap_mm)) < 0)
+	/* by default the matcher's clustering radius: a longer stretch unseen cuts a part in pieces */
+	if ((rc = cl_config_double(d->cfg, "daemon.max_profile_gap_mm", cl_match_cluster_radius(&d->match_params), 0.1,
+				   1000, &d->max_profile_gap_mm)) < 0)
 		return rc;
 	d->scan_speed = d->sweep_speed;
 	if ((rc = cl_config_int(d->cfg, "daemon.settle_ms", 150, 0, 10000, &v)) < 0)

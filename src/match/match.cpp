@@ -46,6 +46,11 @@ void cl_match_params_default(cl_match_params *p)
 	p->seed = 1;
 }
 
+double cl_match_cluster_radius(const cl_match_params *p)
+{
+	return p->cluster_radius_mm > 0 ? p->cluster_radius_mm : 1.5 * p->voxel_mm;
+}
+
 static int check_params(const cl_match_params *p)
 {
 #define RANGE(f, lo, hi)                                                                                          \
@@ -548,7 +553,7 @@ static bool cluster_complete(const Matcher &mt, const Scene &s, const std::vecto
 			lo[d] = std::min(lo[d], (double)s.vc[3 * (size_t)v + d]);
 			hi[d] = std::max(hi[d], (double)s.vc[3 * (size_t)v + d]);
 		}
-	double rad = mt.p.cluster_radius_mm > 0 ? mt.p.cluster_radius_mm : 1.5 * s.voxel;
+	double rad = cl_match_cluster_radius(&mt.p);
 	double margin = 10 + rad + s.voxel, top = 0;
 	for (const Model &m : mt.models) {
 		if (m.faces.empty())

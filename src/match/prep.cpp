@@ -225,7 +225,7 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 	std::vector<char> good(nv);
 	for (size_t v = 0; v < nv; v++)
 		good[v] = block[v] >= bmin && cnt[v] >= cmin;
-	const double rad = prm.cluster_radius_mm > 0 ? prm.cluster_radius_mm : 1.5 * vox, rad2 = rad * rad;
+	const double rad = cl_match_cluster_radius(&prm), rad2 = rad * rad;
 	for (size_t v = 0; v < nv; v++) {
 		if (!good[v])
 			continue;
