@@ -207,6 +207,15 @@ static cl_config *config(const char *fmt, ...)
 	return cfg;
 }
 
+static int open_body(cl_camera **cam, const char *body)
+{
+	cl_config *cfg = config("%s", body);
+	int rc = cl_camera_open(NULL, cfg, "camera", cam);
+	cl_config_destroy(cfg);
+	held_cam = rc == 0 ? *cam : NULL;
+	return rc;
+}
+
 static int open_cam(cl_camera **cam, const char *fmt, ...)
 {
 	char body[1024];
@@ -214,10 +223,24 @@ static int open_cam(cl_camera **cam, const char *fmt, ...)
 	va_start(ap, fmt);
 	vsnprintf(body, sizeof body, fmt, ap);
 	va_end(ap);
-	cl_config *cfg = config("%s", body);
-	int rc = cl_camera_open(NULL, cfg, "camera", cam);
-	cl_config_destroy(cfg);
-	held_cam = rc == 0 ? *cam : NULL;
+	return open_body(cam, body);
+}
+
+/* A freshly spawned camera program binds its port before it answers every request: open as the daemon does,
+ * trying again for a while (one CI run under ASan saw "read_memory timeout" on the first try). */
+static int open_cam_retry(cl_camera **cam, const char *fmt, ...)
+{
+	char body[1024];
+	va_list ap;
+	va_start(ap, fmt);
+	vsnprintf(body, sizeof body, fmt, ap);
+	va_end(ap);
+	int rc = -1;
+	for (int i = 0; i < 10 && rc < 0; i++) {
+		if (i)
+			usleep(300000);
+		rc = open_body(cam, body);
+	}
 	return rc;
 }
 
@@ -532,7 +555,7 @@ static void test_program_killed_and_reopened(void **state)
 	pid_t pid = spawn_fake(NULL);
 	cl_camera *cam = NULL;
 	/* by serial number: found through discovery */
-	int rc = open_cam(&cam, "id = \"%s\"; width = 1600; height = 1200; fps = 30.0;", serial);
+	int rc = open_cam_retry(&cam, "id = \"%s\"; width = 1600; height = 1200; fps = 30.0;", serial);
 	if (rc < 0) {
 		kill_fake(pid);
 		fail_msg("open: %s", cl_err_msg());
@@ -587,7 +610,7 @@ static void test_program_packet_loss(void **state)
 		skip();
 	pid_t pid = spawn_fake("1"); /* 1 packet in 1000 */
 	cl_camera *cam = NULL;
-	int rc = open_cam(&cam, "id = \"127.0.0.1\"; width = 1600; height = 1200; fps = 30.0; packet_size = 8192;");
+	int rc = open_cam_retry(&cam, "id = \"127.0.0.1\"; width = 1600; height = 1200; fps = 30.0; packet_size = 8192;");
 	if (rc < 0) {
 		kill_fake(pid);
 		fail_msg("open: %s", cl_err_msg());
