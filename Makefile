@@ -115,8 +115,10 @@ $(BUILD)/tests/%: $(BUILD)/tests/%.c.o $(TEST_HELPERS) $(LIB)
 	$(Q)$(CXX) $(LDFLAGS) $^ $(LDLIBS) $(shell pkg-config --libs $(TEST_PKGS) 2>/dev/null) $(TEST_LDFLAGS_$*) -o $@
 
 # Every test binary runs even when one fails; the summary line counts them and the exit status says.
+# Under the sanitizers the benchmarks are not built (the plain build compiles them warning-free, make bench runs
+# them; building them under ASan took 74 s of CI's 15 minutes).
 check: deps
-	@$(MAKE) --no-print-directory -j$(JOBS) all
+	@$(MAKE) --no-print-directory -j$(JOBS) $(if $(SAN),$(LIB) $(PROG_BIN) $(TEST_BIN),all)
 	@pass=0; fail=0; failed=""; \
 	for t in $(TEST_BIN); do \
 	  echo "== $$t"; \
