@@ -207,40 +207,40 @@ static cl_config *config(const char *fmt, ...)
 	return cfg;
 }
 
-static int open_body(cl_camera **cam, const char *body)
+/* Open the camera the config text describes; tries > 1: again every 300 ms until it opens (a freshly spawned
+ * camera program binds its port before it answers every request, as the daemon's retries allow: one CI run
+ * under ASan saw "read_memory timeout" on the first try). */
+static int open_tries(cl_camera **cam, int tries, const char *fmt, va_list ap)
 {
-	cl_config *cfg = config("%s", body);
-	int rc = cl_camera_open(NULL, cfg, "camera", cam);
-	cl_config_destroy(cfg);
+	char body[1024];
+	vsnprintf(body, sizeof body, fmt, ap);
+	int rc = -1;
+	for (int i = 0; i < tries && rc < 0; i++) {
+		if (i)
+			usleep(300000);
+		cl_config *cfg = config("%s", body);
+		rc = cl_camera_open(NULL, cfg, "camera", cam);
+		cl_config_destroy(cfg);
+	}
 	held_cam = rc == 0 ? *cam : NULL;
 	return rc;
 }
 
 static int open_cam(cl_camera **cam, const char *fmt, ...)
 {
-	char body[1024];
 	va_list ap;
 	va_start(ap, fmt);
-	vsnprintf(body, sizeof body, fmt, ap);
+	int rc = open_tries(cam, 1, fmt, ap);
 	va_end(ap);
-	return open_body(cam, body);
+	return rc;
 }
 
-/* A freshly spawned camera program binds its port before it answers every request: open as the daemon does,
- * trying again for a while (one CI run under ASan saw "read_memory timeout" on the first try). */
 static int open_cam_retry(cl_camera **cam, const char *fmt, ...)
 {
-	char body[1024];
 	va_list ap;
 	va_start(ap, fmt);
-	vsnprintf(body, sizeof body, fmt, ap);
+	int rc = open_tries(cam, 10, fmt, ap);
 	va_end(ap);
-	int rc = -1;
-	for (int i = 0; i < 10 && rc < 0; i++) {
-		if (i)
-			usleep(300000);
-		rc = open_body(cam, body);
-	}
 	return rc;
 }
 

@@ -49,9 +49,10 @@ static int gauss_newton_step(const double H[21], const double g[6], const RestFa
 				nb = 4;
 			}
 		}
-		Eigen::MatrixXd Bk = B.leftCols(nb);
-		Eigen::MatrixXd Ak = Bk.transpose() * A * Bk;
-		Eigen::VectorXd gk = Bk.transpose() * gv;
+		/* sized at most 6 x 4 on the stack: no allocation in the ICP's inner step */
+		Eigen::Matrix<double, 6, Eigen::Dynamic, 0, 6, 4> Bk = B.leftCols(nb);
+		Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 4, 4> Ak = Bk.transpose() * A * Bk;
+		Eigen::Matrix<double, Eigen::Dynamic, 1, 0, 4, 1> gk = Bk.transpose() * gv;
 		Ak.diagonal().array() += 1e-6 * Ak.trace() / nb + 1e-12;
 		x = Bk * Ak.ldlt().solve(gk);
 	} else {
@@ -300,8 +301,7 @@ struct Cand {
 	int model;
 	Pose T; /* T_Q_M */
 	double score;
-	bool planar; /* from a resting face: refined in x, y, yaw only (the part lies on the pallet) */
-	int face;    /* the resting face it came from, -1 for a PCA frame */
+	int face; /* the resting face it came from (refined on it: x, y, yaw), -1 for a PCA frame (free) */
 };
 
 /* The view check of a resting-face pose, quick enough for every hypothesis: the face's top-view cells against
@@ -523,7 +523,7 @@ void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int
 		 * keeps one, and a free one (a pin rolled about its axis) must not displace the resting one */
 		if (!planar)
 			sc *= 0.97;
-		c.push_back({ mi, X, sc, planar, face });
+		c.push_back({ mi, X, sc, face });
 	};
 	for (size_t fi = 0; fi < m.faces.size(); fi++) {
 		const RestFace &f = m.faces[fi];
@@ -1117,7 +1117,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 				c.score *= std::min(1.0, vc.coverage() / 0.6) * (1 - vc.see_frac());
 				/* the prior that a part lies on one of its resting faces: a free pose must explain clearly
 				 * more to win (a round part's roll, say, is free to fit the noise) */
-				if (!c.planar)
+				if (c.face < 0)
 					c.score *= 0.97;
 				if (std::fabs(vc.min_z) > p.max_lift_mm + vox)
 					c.score = 0;

@@ -268,7 +268,8 @@ inline bool explains_voxel(const Model &m, const Scene &s, const Pose &Ti, int32
 int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
 	const RestFace *rest, double alpha, bool roll = false);
 
-/* The final ICP, both ways (fit.cpp); a line contact may roll. */
+/* The final ICP, both ways (fit.cpp); a part from a resting face stays on it (a line contact does not roll here:
+ * the outline term biased a free roll). */
 void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, const RestFace *rest);
 
 /* The resting face a pose came from (face >= 0), or nullptr for a free pose. */
