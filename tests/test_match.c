@@ -610,6 +610,57 @@ static void lying_pin_rolls_to_its_flat(void **state)
 	cl_mesh_finish(&pin);
 }
 
+/* A pin standing on its end, seen at 20 deg: its yaw shows only in the flat. Turned away from the camera, the flat
+ * is only the chord of the top disc, whose few edge points leave the yaw free by degrees: the fit must say so
+ * (yaw_slack_deg, ambiguous), and the data at the truth say the same. Turned towards it, the flat's face fixes
+ * the yaw: a pick. */
+static void standing_pin_yaw_left_free(void **state)
+{
+	(void)state;
+	rng_state = 5150;
+	cl_mesh pin;
+	if (cl_mesh_read("config/models/pin.stl", &pin) < 0)
+		fail_msg("%s", cl_err_msg());
+	cl_match *m = shipped_matcher();
+	/* the camera looks along +x+y: the flat (M's +z) faces away at 70 deg, towards it at 250 (off the scan's grid rows,
+	 * which along the chord would draw its edge exactly) */
+	const double flat_deg[2] = { 70, 250 };
+	for (int k = 0; k < 2; k++) {
+		double c = cos(flat_deg[k] * DEG), s = sin(flat_deg[k] * DEG);
+		/* columns: M's x (the axis) up, M's y = z x x, M's z (the flat's normal) level */
+		double M16[16] = { 0, s, c, 150, 0, -c, s, 120, 1, 0, 0, 25, 0, 0, 0, 1 };
+		part pt;
+		pt.mesh = &pin;
+		assert_int_equal(cl_tf_from_m16(M16, "test", &pt.T_P_M), 0);
+		scan_opts o = default_scan();
+		cl_cloud cl;
+		scan(&pt, 1, &o, &cl);
+		cl_match_result r;
+		assert_int_equal(cl_match_run(m, &cl, &r), 0);
+		assert_int_equal(r.n_detections, 1);
+		const cl_detection *d = &r.detections[0];
+		assert_int_equal(d->model, 2);
+		double truth_slack;
+		assert_int_equal(cl_match_yaw_slack(m, 2, &cl, &pt.T_P_M, &truth_slack), 0);
+		double ang, tr;
+		assert_int_equal(cl_match_pose_error(m, 2, &d->T_P_M, &pt.T_P_M, &ang, &tr), 0);
+		if (k == 0) {
+			if (d->yaw_slack_deg <= 1 || truth_slack <= 1 || !d->ambiguous)
+				fail_msg("flat away: yaw slack %.1f deg (at the truth %.1f), ambiguous %d, error %.2f deg",
+					 d->yaw_slack_deg, truth_slack, d->ambiguous, ang / DEG);
+			assert_true(tr < 10 && ang / DEG < d->yaw_slack_deg * 2 + 0.5); /* found, within what it says */
+		} else {
+			if (d->yaw_slack_deg > 0.4 || truth_slack > 0.4)
+				fail_msg("flat in view: yaw slack %.1f deg (at the truth %.1f)", d->yaw_slack_deg, truth_slack);
+			expect_pose(m, &r, 2, &pt.T_P_M, 0.1, 0.2);
+		}
+		cl_match_result_finish(&r);
+		cl_cloud_finish(&cl);
+	}
+	cl_match_destroy(m);
+	cl_mesh_finish(&pin);
+}
+
 static void partial_view(void **state)
 {
 	fixture *f = *state;
@@ -914,6 +965,7 @@ int main(void)
 		cmocka_unit_test(pin_in_two_pieces_from_a_scan),
 		cmocka_unit_test(upright_bracket_in_pieces_from_a_scan),
 		cmocka_unit_test(lying_pin_rolls_to_its_flat),
+		cmocka_unit_test(standing_pin_yaw_left_free),
 		cmocka_unit_test(partial_view),
 		cmocka_unit_test(symmetric_parts_canonical),
 		cmocka_unit_test(unknown_shapes),

@@ -57,6 +57,8 @@ typedef struct cl_match_params {
 	                               rest on it; one lying on another part is not reported); 3 */
 	double ambiguity_margin;    /* ambiguous when the second-best distinct pose scores >= (1 - margin) *
 	                               best; 0.03 */
+	double max_yaw_slack_deg;   /* ambiguous when the fit turns this far about the vertical with its points
+	                               fitting as well (cl_detection.yaw_slack_deg); 1 */
 	int threads;                /* worker threads; default 2 */
 	uint64_t seed;              /* for the pallet plane's RANSAC; default 1 */
 } cl_match_params;
@@ -109,6 +111,10 @@ cl_tf cl_match_canonical(const cl_match *m, int model, const cl_tf *T_P_M);
 int cl_match_pose_error(const cl_match *m, int model, const cl_tf *est, const cl_tf *truth, double *angle,
 			double *trans_mm);
 
+/* The yaw a cloud leaves free at a pose (deg, probed as cl_detection.yaw_slack_deg is, on the cloud's points above
+ * the pallet within 1 mm of the model there): at the truth, the bound any fit of that cloud has. Benchmarks. */
+int cl_match_yaw_slack(const cl_match *m, int model, const cl_cloud *cloud, const cl_tf *T_P_M, double *deg);
+
 typedef struct cl_detection {
 	int model;           /* index into the matcher's models */
 	cl_tf T_P_M;         /* canonical pose */
@@ -118,7 +124,11 @@ typedef struct cl_detection {
 	double coverage;     /* fraction of the model's top-view footprint that the scan measured */
 	double confidence;   /* 0..1: coverage, inlier fraction, rms and the margin over the next pose */
 	double margin;       /* 1 - second-best / best score, over distinct poses and models (1 when none) */
-	bool ambiguous;      /* margin < ambiguity_margin: do not pick */
+	double yaw_slack_deg; /* how far the fit turns about the vertical before its points fit it worse: the
+	                         data's own bound on the yaw (a part seen from above has it from its outline; a pin
+	                         on its end, from the chord of its flat). Probed 0.1 to 12.8 deg each way, doubling;
+	                         0 when even 0.1 deg is told apart, 12.8 when none is */
+	bool ambiguous;      /* margin < ambiguity_margin or yaw_slack_deg > max_yaw_slack_deg: do not pick */
 	int cluster;         /* the cluster it was found in */
 } cl_detection;
 

@@ -386,10 +386,11 @@ void cycle_match_done(struct daemon *d)
 	json_t *list = json_array();
 	for (size_t i = 0; i < d->match_result.n_detections; i++) {
 		const cl_detection *det = &d->match_result.detections[i];
-		json_array_append_new(list, json_pack("{s:s, s:o, s:f, s:f, s:f, s:b}", "model",
+		json_array_append_new(list, json_pack("{s:s, s:o, s:f, s:f, s:f, s:f, s:b}", "model",
 						      cl_match_model_name(d->matcher, det->model), "T_P_M", tf_json(&det->T_P_M),
 						      "rms_mm", det->rms_mm, "coverage", det->coverage, "confidence",
-						      det->confidence, "ambiguous", det->ambiguous));
+						      det->confidence, "yaw_slack_deg", det->yaw_slack_deg, "ambiguous",
+						      det->ambiguous));
 	}
 	cl_info("cycle %llu: %zu detections, %d unknown clusters, matched in %.1f ms after the sweep (%d of %d clusters "
 		"during it, in %d looks)", (unsigned long long)d->cycle, d->match_result.n_detections,

@@ -814,6 +814,120 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 	T.R = orthonormalize(T.R);
 }
 
+/* A point's signed distance to the model's surface at the pose whose inverse is Ti and its direction (M): exact on a
+ * mesh; on a cloud model the closest-sample grid's (its lateral slack blurs the outline: the slack below comes out
+ * wider, never narrower). */
+static bool surface_offset(const Model &m, const Pose &Ti, const float *p, float *d, float n[3])
+{
+	Vec3 q = Ti * Vec3(p[0], p[1], p[2]);
+	float qq[3] = { (float)q[0], (float)q[1], (float)q[2] }, c[3];
+	if (!m.stri.empty())
+		return closest_on_mesh(m, qq, c, n, d);
+	Corr cr;
+	if (!corr(m, qq[0], qq[1], qq[2], &cr))
+		return false;
+	*d = cr.dpl < 0 ? -cr.dist : cr.dist;
+	memcpy(n, cr.n, 3 * sizeof(float));
+	return true;
+}
+
+double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T)
+{
+	const size_t n = pts.size() / 3;
+	const float on_part = 0.5f; /* mm: a point of the part (and the cap of a point's squared distance) */
+	const double limit = 12.8;  /* deg: the widest probe */
+	if (n < 10)
+		return limit;
+	/* a part round about a vertical axis has no yaw to fix: every turn is the same pose */
+	if (m.sym_cont && std::fabs((T.R * m.sym_axis).normalized()[2]) > std::cos(M_PI / 180))
+		return 0;
+	/* the points near the outline (their grid sample in the model's edge band), at most max_sel of them evenly
+	 * (each then stands for `weight`), and their distance now */
+	const size_t max_sel = 256;
+	const Pose Ti = T.inverse();
+	std::vector<size_t> band;
+	Vec3 c = Vec3::Zero();
+	for (size_t i = 0; i < n; i++) {
+		const float *p = &pts[3 * i];
+		c += Vec3(p[0], p[1], p[2]);
+		Vec3 q = Ti * Vec3(p[0], p[1], p[2]);
+		int32_t si = m.grid.lookup((float)q[0], (float)q[1], (float)q[2]);
+		if (si >= 0 && m.near_edge[si])
+			band.push_back(i);
+	}
+	c /= (double)n;
+	const size_t stride = std::max<size_t>(1, (band.size() + max_sel - 1) / max_sel);
+	std::vector<float> sel;
+	std::vector<double> d0;
+	for (size_t j = 0; j < band.size(); j += stride) {
+		const float *p = &pts[3 * band[j]];
+		float d, nm[3];
+		if (!surface_offset(m, Ti, p, &d, nm) || std::fabs(d) > on_part)
+			continue;
+		sel.insert(sel.end(), p, p + 3);
+		d0.push_back((double)d * d);
+	}
+	const double weight = (double)stride;
+	/* a turn is told apart when its points' squared distances grow by more than 9 sigma^2 (the 3-sigma
+	 * likelihood ratio of one parameter), sigma the fit's own residual there: a noisy outline holds the yaw
+	 * less tightly than a clean one */
+	double ss = 0;
+	for (double d2 : d0)
+		ss += d2;
+	const double sigma2 = std::max(d0.empty() ? 0.0 : ss / (double)d0.size(), 0.02 * 0.02);
+	const double cap2 = (double)on_part * on_part;
+	/* the turned pose's squared distances grown, after the shift in x, y that suits it best (a turn about the
+	 * wrong centre would show a shift the points refuse, not the turn) */
+	auto grown = [&](Pose X) {
+		double g = 0;
+		for (int it = 0; it < 3; it++) {
+			const Pose Xi = X.inverse();
+			double A[3] = { 0, 0, 0 }, b[2] = { 0, 0 };
+			g = 0;
+			for (size_t k = 0; k < d0.size(); k++) {
+				float d, nm[3];
+				if (!surface_offset(m, Xi, &sel[3 * k], &d, nm)) {
+					g += cap2 - d0[k];
+					continue;
+				}
+				g += std::min(cap2, (double)d * d) - d0[k];
+				if (std::fabs(d) > 2 * on_part)
+					continue;
+				Vec3 nq = X.R * Vec3(nm[0], nm[1], nm[2]);
+				double u = 1 - (double)d * d / (4 * cap2), w = u * u;
+				A[0] += w * nq[0] * nq[0];
+				A[1] += w * nq[0] * nq[1];
+				A[2] += w * nq[1] * nq[1];
+				b[0] += w * nq[0] * d;
+				b[1] += w * nq[1] * d;
+			}
+			if (it == 2)
+				break;
+			double reg = 1e-6 * (A[0] + A[2]) + 1e-9, a0 = A[0] + reg, a2 = A[2] + reg;
+			double det = a0 * a2 - A[1] * A[1];
+			double vx = (a2 * b[0] - A[1] * b[1]) / det, vy = (a0 * b[1] - A[1] * b[0]) / det;
+			if (!std::isfinite(vx) || !std::isfinite(vy))
+				break;
+			X.t[0] += vx;
+			X.t[1] += vy;
+		}
+		return g * weight;
+	};
+	double side[2] = { limit, limit };
+	for (int sgn = 0; sgn < 2; sgn++)
+		for (double deg = 0.1; deg <= limit; deg *= 2) {
+			Pose X = T;
+			Mat3 Rz = rot_z((sgn ? -deg : deg) * M_PI / 180);
+			X.R = Rz * T.R;
+			X.t = Rz * (T.t - c) + c;
+			if (grown(X) > 9 * sigma2) {
+				side[sgn] = deg / 2 < 0.1 ? 0 : deg / 2;
+				break;
+			}
+		}
+	return std::max(side[0], side[1]);
+}
+
 namespace {
 
 typedef std::vector<std::pair<int, Pose>> Found; /* the cluster's detections so far: model, T_Q_M */
@@ -952,6 +1066,8 @@ void set_fit(const Matcher &mt, const Scene &s, const Fine &f, cl_detection *d)
 	double cf = std::min(1.0, d->coverage / 0.6) * d->inlier_frac * std::exp(-std::pow(d->rms_mm / (2 * p.max_rms_mm), 2)) *
 		    std::min(1.0, d->margin / (3 * std::max(1e-6, p.ambiguity_margin)));
 	d->confidence = std::max(0.0, std::min(1.0, cf));
+	d->yaw_slack_deg = yaw_slack(mt.models[d->model], f.pts, f.T);
+	d->ambiguous = d->margin < p.ambiguity_margin || d->yaw_slack_deg > p.max_yaw_slack_deg;
 }
 
 /* The comparable score of a pose on a fixed point set: soft inliers less the see-through cells (in points). */
@@ -1214,7 +1330,6 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 		cl_detection d{};
 		d.model = cands[chosen].model;
 		d.margin = s1 > 0 ? std::max(0.0, std::min(1.0, 1 - s2 / s1)) : 0;
-		d.ambiguous = d.margin < p.ambiguity_margin;
 		d.cluster = ci;
 		set_fit(mt, s, best, &d);
 		out->dets.push_back(d);

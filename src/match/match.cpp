@@ -42,6 +42,7 @@ void cl_match_params_default(cl_match_params *p)
 	p->max_continuation = 0.6;
 	p->max_lift_mm = 3.0;
 	p->ambiguity_margin = 0.03;
+	p->max_yaw_slack_deg = 1;
 	p->threads = 2;
 	p->seed = 1;
 }
@@ -73,6 +74,7 @@ static int check_params(const cl_match_params *p)
 	RANGE(max_continuation, 0, 1);
 	RANGE(max_lift_mm, 0, 10000);
 	RANGE(ambiguity_margin, 0, 1);
+	RANGE(max_yaw_slack_deg, 0, 180);
 	RANGE(threads, 1, 64);
 #undef RANGE
 	return 0;
@@ -285,6 +287,32 @@ int cl_match_pose_error(const cl_match *m, int model, const cl_tf *est, const cl
 		*angle = a;
 	if (trans_mm)
 		*trans_mm = t;
+	return 0;
+}
+
+int cl_match_yaw_slack(const cl_match *m, int model, const cl_cloud *cloud, const cl_tf *T_P_M, double *deg)
+{
+	if (!m || !cloud || !T_P_M || !deg || model < 0 || model >= (int)m->mt.models.size())
+		return cl_errorf(-CL_EINVAL, "match: yaw slack: bad model %d or NULL argument", model);
+	const Model &md = m->mt.models[model];
+	const Pose T = pose_from_tf(*T_P_M), Ti = T.inverse();
+	const Vec3 c = T * md.centroid;
+	const double r2 = (md.radius + 3) * (md.radius + 3);
+	/* the points the matcher would have: above the pallet, on the part (within 1 mm of its surface) */
+	std::vector<float> pts;
+	for (size_t i = 0; i < cloud->n; i++) {
+		const float *p = &cloud->xyz[3 * i];
+		if (!(p[2] > m->mt.p.pallet_eps_mm) || (Vec3(p[0], p[1], p[2]) - c).squaredNorm() > r2)
+			continue;
+		Vec3 q = Ti * Vec3(p[0], p[1], p[2]);
+		float qq[3] = { (float)q[0], (float)q[1], (float)q[2] }, cp[3], n[3], d;
+		Corr cr;
+		bool near = md.stri.empty() ? corr(md, qq[0], qq[1], qq[2], &cr) && cr.dist <= 1
+					    : closest_on_mesh(md, qq, cp, n, &d) && std::fabs(d) <= 1;
+		if (near)
+			pts.insert(pts.end(), p, p + 3);
+	}
+	*deg = yaw_slack(md, pts, T);
 	return 0;
 }
 
@@ -754,6 +782,7 @@ char *cl_match_result_json(const cl_match *m, const cl_match_result *r)
 		json_object_set_new(o, "inliers", json_real(d.inlier_frac));
 		json_object_set_new(o, "coverage", json_real(d.coverage));
 		json_object_set_new(o, "confidence", json_real(d.confidence));
+		json_object_set_new(o, "yaw_slack_deg", json_real(d.yaw_slack_deg));
 		json_object_set_new(o, "ambiguous", json_boolean(d.ambiguous));
 		json_array_append_new(arr, o);
 	}

@@ -272,6 +272,12 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
  * the outline term biased a free roll). */
 void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, const RestFace *rest);
 
+/* How far a fit (T_Q_M on points in Q) turns about the vertical, each way, before its points near the outline fit it
+ * clearly worse, each turned pose shifted in x, y to suit them best: the yaw the data leave free (deg; probes
+ * 0.1 .. 12.8 doubling, 0 when the first is told apart; 0 for a part round about a vertical axis). At most 256
+ * points, evenly: a few milliseconds a part. */
+double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T);
+
 /* The resting face a pose came from (face >= 0), or nullptr for a free pose. */
 inline const RestFace *rest_of(const Model &m, int face)
 {

@@ -54,6 +54,7 @@ struct Scene {
 struct Summary {
 	std::vector<double> time_ms, cpu_ms, time8_ms, terr, rerr, rms;
 	std::vector<double> terr_pick, rerr_pick; /* of detections not flagged ambiguous: the ones a cell would pick */
+	std::vector<double> slack_truth;          /* the yaw each scene's data leave free at the truth, per part */
 	int truth = 0, tp = 0, fp = 0, half = 0, half_tp = 0, unknown = 0, ambiguous = 0;
 };
 
@@ -140,6 +141,14 @@ cl_match *make_matcher(const std::string &models_dir, const cl_match_params &p)
 }
 
 /* Run every scene; per-detection scoring against the truth. */
+int model_index(const cl_match *m, const std::string &name)
+{
+	for (int i = 0; i < cl_match_model_count(m); i++)
+		if (name == cl_match_model_name(m, i))
+			return i;
+	return -1;
+}
+
 bool run_all(cl_match *m, const std::vector<Scene> &scenes, Summary &s, bool verbose)
 {
 	for (const Scene &sc : scenes) {
@@ -184,10 +193,11 @@ bool run_all(cl_match *m, const std::vector<Scene> &scenes, Summary &s, bool ver
 			used[best] = 1;
 			tp++;
 			if (verbose)
-				printf("# %s: %s err %.3f mm %.3f deg: d = (%.3f, %.3f, %.3f) rms %.3f cov %.2f conf %.2f%s\n",
+				printf("# %s: %s err %.3f mm %.3f deg: d = (%.3f, %.3f, %.3f) rms %.3f cov %.2f conf %.2f "
+				       "slack %.1f deg%s\n",
 				       sc.name.c_str(), name, bt, ba * 180 / M_PI, d.T_P_M.t[0] - sc.parts[best].T.t[0],
 				       d.T_P_M.t[1] - sc.parts[best].T.t[1], d.T_P_M.t[2] - sc.parts[best].T.t[2], d.rms_mm, d.coverage,
-				       d.confidence, d.ambiguous ? " ambiguous" : "");
+				       d.confidence, d.yaw_slack_deg, d.ambiguous ? " ambiguous" : "");
 			s.terr.push_back(bt);
 			s.rerr.push_back(ba * 180 / M_PI);
 			if (!d.ambiguous) {
@@ -197,6 +207,9 @@ bool run_all(cl_match *m, const std::vector<Scene> &scenes, Summary &s, bool ver
 			s.rms.push_back(d.rms_mm);
 		}
 		for (size_t j = 0; j < sc.parts.size(); j++) {
+			double sl;
+			if (cl_match_yaw_slack(m, model_index(m, sc.parts[j].model), &sc.cloud, &sc.parts[j].T, &sl) == 0)
+				s.slack_truth.push_back(sl);
 			if (sc.parts[j].unoccluded >= 0.5) {
 				s.half++;
 				s.half_tp += used[j];
@@ -236,6 +249,9 @@ void print_summary(const char *prefix, const Summary &s)
 	printf("bench: %s.pickable_trans_err_p95 %.4f mm\n", prefix, quantile(s.terr_pick, 0.95));
 	printf("bench: %s.pickable_rot_err_median %.4f deg\n", prefix, quantile(s.rerr_pick, 0.5));
 	printf("bench: %s.pickable_rot_err_p95 %.4f deg\n", prefix, quantile(s.rerr_pick, 0.95));
+	/* what no fit can beat: how far the data let the truth turn (a pin on its end: degrees) */
+	printf("bench: %s.yaw_slack_at_truth_median %.2f deg\n", prefix, quantile(s.slack_truth, 0.5));
+	printf("bench: %s.yaw_slack_at_truth_p95 %.2f deg\n", prefix, quantile(s.slack_truth, 0.95));
 	printf("bench: %s.recall %.1f %%\n", prefix, s.truth ? 100.0 * s.tp / s.truth : 0.0);
 	printf("bench: %s.recall_half_visible %.1f %%\n", prefix, s.half ? 100.0 * s.half_tp / s.half : 0.0);
 	printf("bench: %s.false_positives %d count\n", prefix, s.fp);

@@ -55,10 +55,11 @@ int cmd_scan(int argc, char **argv)
 	json_t *x;
 	json_array_foreach(list, i, x) {
 		json_t *T = json_object_get(x, "T_P_M");
-		printf("  %-12s at x %7.2f y %7.2f z %6.2f mm  confidence %.2f  rms %.3f mm%s\n",
+		printf("  %-12s at x %7.2f y %7.2f z %6.2f mm  confidence %.2f  rms %.3f mm  yaw free %.1f deg%s\n",
 		       json_string_value(json_object_get(x, "model")), json_number_value(json_array_get(T, 3)),
 		       json_number_value(json_array_get(T, 7)), json_number_value(json_array_get(T, 11)),
 		       json_number_value(json_object_get(x, "confidence")), json_number_value(json_object_get(x, "rms_mm")),
+		       json_number_value(json_object_get(x, "yaw_slack_deg")),
 		       json_is_true(json_object_get(x, "ambiguous")) ? "  AMBIGUOUS" : "");
 	}
 	json_decref(r);
