@@ -122,7 +122,7 @@ typedef struct cl_detection {
 	double inlier_frac;  /* inliers / scene points in the model's neighbourhood */
 	int n_inliers;       /* full-resolution inlier points */
 	double coverage;     /* fraction of the model's top-view footprint that the scan measured */
-	double confidence;   /* 0..1: coverage, inlier fraction, rms and the margin over the next pose */
+	double confidence;   /* 0..1: coverage, inlier fraction, rms, the margin over the next pose, the yaw slack */
 	double margin;       /* 1 - second-best / best score, over distinct poses and models (1 when none) */
 	double yaw_slack_deg; /* how far the fit turns about the vertical before its points fit it worse: the
 	                         data's own bound on the yaw (a part seen from above has it from its outline; a pin

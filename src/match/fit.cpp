@@ -1063,11 +1063,12 @@ void set_fit(const Matcher &mt, const Scene &s, const Fine &f, cl_detection *d)
 	d->inlier_frac = f.frac;
 	d->n_inliers = f.inliers;
 	d->coverage = f.vc.coverage();
-	double cf = std::min(1.0, d->coverage / 0.6) * d->inlier_frac * std::exp(-std::pow(d->rms_mm / (2 * p.max_rms_mm), 2)) *
-		    std::min(1.0, d->margin / (3 * std::max(1e-6, p.ambiguity_margin)));
-	d->confidence = std::max(0.0, std::min(1.0, cf));
 	d->yaw_slack_deg = yaw_slack(mt.models[d->model], f.pts, f.T);
 	d->ambiguous = d->margin < p.ambiguity_margin || d->yaw_slack_deg > p.max_yaw_slack_deg;
+	double cf = std::min(1.0, d->coverage / 0.6) * d->inlier_frac * std::exp(-std::pow(d->rms_mm / (2 * p.max_rms_mm), 2)) *
+		    std::min(1.0, d->margin / (3 * std::max(1e-6, p.ambiguity_margin))) *
+		    std::min(1.0, p.max_yaw_slack_deg / std::max(1e-6, d->yaw_slack_deg));
+	d->confidence = std::max(0.0, std::min(1.0, cf));
 }
 
 /* The comparable score of a pose on a fixed point set: soft inliers less the see-through cells (in points). */
