@@ -912,6 +912,14 @@ static void bad_input(void **state)
 	cl_mesh empty = { 0 };
 	assert_true(cl_match_add_mesh(m, "empty", &empty, NULL) < 0);
 	assert_int_equal(cl_match_add_mesh(m, "box", &f->box, NULL), 0);
+	/* the yaw probe: a bad model or a missing argument is an error; no points leave the yaw wholly free */
+	cl_tf I = cl_tf_identity();
+	double slack = -1;
+	assert_int_equal(cl_match_yaw_slack(m, 7, &c, &I, &slack), -CL_EINVAL);
+	assert_int_equal(cl_match_yaw_slack(m, 0, NULL, &I, &slack), -CL_EINVAL);
+	assert_int_equal(cl_match_yaw_slack(m, 0, &c, &I, NULL), -CL_EINVAL);
+	assert_int_equal(cl_match_yaw_slack(m, 0, &c, &I, &slack), 0);
+	assert_true(slack >= 12.8);
 	assert_true(cl_match_add_mesh(m, "box", &f->box, NULL) < 0); /* name taken */
 	assert_non_null(strstr(cl_err_msg(), "taken"));
 	double rot[1][9] = { { 2, 0, 0, 0, 1, 0, 0, 0, 1 } };
