@@ -414,7 +414,13 @@ int main(int argc, char **argv)
 	/* the PCL baseline's row, measured earlier in this `make bench` run on the same scenes */
 	json_error_t e;
 	json_t *pcl = json_load_file((dir + "/pcl_result.json").c_str(), 0, &e);
+	char pcl_row[200] = "";
 	if (pcl) {
+		auto num = [&](const char *k) { return json_number_value(json_object_get(pcl, k)); };
+		snprintf(pcl_row, sizeof pcl_row, "# PCL pipeline %9.1f  %7.4f / %7.4f  %7.4f / %7.4f  %5.1f %%  %lld\n",
+			 num("time_per_scene_median_ms"), num("trans_err_median_mm"), num("trans_err_p95_mm"),
+			 num("rot_err_median_deg"), num("rot_err_p95_deg"), 100 * num("recall"),
+			 (long long)json_integer_value(json_object_get(pcl, "false_positives")));
 		double pt = json_number_value(json_object_get(pcl, "time_per_scene_median_ms"));
 		printf("bench: match.pcl_ms_per_scene %.1f ms\n", pt);
 		printf("bench: match.pcl_trans_err_median %.4f mm\n",
@@ -432,6 +438,7 @@ int main(int argc, char **argv)
 	printf("# clampless    %9.1f  %7.4f / %7.4f  %7.4f / %7.4f  %5.1f %%  %d\n", quantile(s.time_ms, 0.5),
 	       quantile(s.terr, 0.5), quantile(s.terr, 0.95), quantile(s.rerr, 0.5), quantile(s.rerr, 0.95),
 	       s.truth ? 100.0 * s.tp / s.truth : 0.0, s.fp);
+	fputs(pcl_row, stdout);
 
 	if (!sweep)
 		return 0;
