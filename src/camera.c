@@ -359,12 +359,18 @@ uint64_t cl_frame_counter_next(cl_frame_counter *c, uint64_t raw, unsigned bits,
 			back--;
 		if (fwd == 0) {
 			id = c->ext; /* the same frame again */
-		} else if (back < fwd && back < 1024) {
+		} else if (back < fwd && back <= CL_FRAME_LATE_MAX) {
 			/* a frame older than the last one: finished late (timed out after its successor), it was
 			 * counted in the gap before that successor */
 			id = c->ext - back;
 			g = -1;
 			raw = c->last_raw;
+		} else if (back < fwd) {
+			/* further back than frames can be in flight: the counter started over (an acquisition
+			 * restart, or a damaged first frame's id); carry on from here, nothing counted lost */
+			c->ext++;
+			id = c->ext;
+			c->restarts++;
 		} else {
 			c->ext += fwd;
 			id = c->ext;

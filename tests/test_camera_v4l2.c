@@ -582,6 +582,20 @@ static void test_frame_counter(void **state)
 	assert_int_equal(gap, 0);
 	assert_int_equal(cl_frame_counter_next(&c, 5, 16, 1, &gap), 65540); /* repeated */
 	assert_int_equal(gap, 0);
+	/* far further back than buffers can be in flight: the counter restarted (a first frame's damaged id, or an
+	 * acquisition restart), not 400 late frames: counting goes on from the newest id, nothing lost */
+	cl_frame_counter r = { 0 };
+	cl_frame_counter_next(&r, 500, 16, 1, &gap);
+	assert_int_equal(cl_frame_counter_next(&r, 100, 16, 1, &gap), 501);
+	assert_int_equal(gap, 0);
+	assert_int_equal(r.restarts, 1);
+	assert_int_equal(cl_frame_counter_next(&r, 101, 16, 1, &gap), 502);
+	assert_int_equal(gap, 0);
+	assert_int_equal(cl_frame_counter_next(&r, 104, 16, 1, &gap), 505); /* 102, 103 lost */
+	assert_int_equal(gap, 2);
+	assert_int_equal(cl_frame_counter_next(&r, 103, 16, 1, &gap), 504); /* late, within the window */
+	assert_int_equal(gap, -1);
+	assert_int_equal(r.restarts, 1);
 	/* a lost wrap: 65534 -> 2 skips 65535 and 1 */
 	cl_frame_counter d = { 0 };
 	cl_frame_counter_next(&d, 65534, 16, 1, &gap);

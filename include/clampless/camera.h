@@ -164,8 +164,12 @@ int64_t cl_camera_clock_to_mono_ns(int clock_id, int64_t ns);
  * `skip_zero`; 32 for V4L2 sequence; 64 for none). Returns the 64-bit id and, in *gap, how many ids were
  * skipped since the newest one so far (0 for consecutive frames and on the first call), or -1 for a frame
  * older than the newest (it finished late, and was counted in an earlier gap: subtract it there). */
+/* A jump back by more than CL_FRAME_LATE_MAX ids is no late frame (no stream holds that many buffers): the
+ * counter restarted; the frame gets the next id, gap 0, and `restarts` counts it. */
+#define CL_FRAME_LATE_MAX 64
 typedef struct cl_frame_counter {
 	uint64_t last_raw, ext;
+	uint64_t restarts;
 	int seen;
 } cl_frame_counter;
 uint64_t cl_frame_counter_next(cl_frame_counter *c, uint64_t raw, unsigned bits, int skip_zero, int64_t *gap);
