@@ -5,9 +5,12 @@
 
 #include "clampless/match.h"
 
-/* Eigen 3.4's AVX/AVX-512 bfloat16 paths have unused variables: -march=native (the bench build) would stop on them */
+/* Eigen 3.4's AVX/AVX-512 bfloat16 paths have unused variables, and GCC 12 takes its AVX-512 reductions'
+ * _mm256_undefined_pd() for an uninitialised read: -march=native (the bench build) on an AVX-512 machine would
+ * stop on either */
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wunused-variable"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 #include <Eigen/Dense>
 #pragma GCC diagnostic pop
 
