@@ -14,6 +14,7 @@
 #include <cstring>
 #include <new>
 #include <numeric>
+#include <system_error>
 #include <thread>
 
 using namespace clm;
@@ -347,8 +348,13 @@ static void match_clusters(const Matcher &mt, const Scene &s, const std::vector<
 	};
 	int nt = std::max(1, std::min(threads, nt_todo));
 	std::vector<std::thread> th;
-	for (int i = 1; i < nt; i++)
-		th.emplace_back(worker);
+	for (int i = 1; i < nt; i++) {
+		try {
+			th.emplace_back(worker);
+		} catch (const std::system_error &) {
+			break; /* no thread to be had: the caller's worker takes what is left */
+		}
+	}
 	worker();
 	for (std::thread &t : th)
 		t.join();
@@ -494,18 +500,30 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 	return 0;
 }
 
+static double ms_since(std::chrono::steady_clock::time_point t0)
+{
+	return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+}
+
 static int run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)
 {
 	const Matcher &mt = m->mt;
 	Scene s;
+	auto t0 = std::chrono::steady_clock::now();
 	int rc = scene_build(s, mt.p, cloud);
 	if (rc < 0)
 		return rc;
+	cl_debug("match: scene of %zu points: %zu voxels, %zu clusters in %.1f ms", cloud->n, s.vcluster.size(),
+		 s.clusters.size(), ms_since(t0));
 	std::vector<int> todo(s.clusters.size());
 	std::iota(todo.begin(), todo.end(), 0);
 	std::vector<ClusterResult> res(todo.size());
+	auto t1 = std::chrono::steady_clock::now();
 	match_clusters(mt, s, todo, res, mt.p.threads, nullptr);
-	return merge_results(mt, s, res, out);
+	auto t2 = std::chrono::steady_clock::now();
+	rc = merge_results(mt, s, res, out);
+	cl_debug("match: clusters %.1f ms, merge %.1f ms", ms_since(t1) - ms_since(t2), ms_since(t2));
+	return rc;
 }
 
 int cl_match_run(cl_match *m, const cl_cloud *cloud, cl_match_result *out)

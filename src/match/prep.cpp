@@ -7,8 +7,33 @@
 #include <cerrno>
 #include <numeric>
 #include <random>
+#include <system_error>
+#include <thread>
 
 namespace clm {
+
+/* fn(begin, end, part) over [0, n) in `parts` contiguous pieces, each on its own thread (the caller's the
+ * first); few items stay on the caller's, and so does a piece whose thread cannot be started. The pieces must
+ * not allocate (an exception there would end the process) and write only what is theirs. */
+template <class F> static void split_run(size_t n, int parts, size_t min_piece, F fn)
+{
+	parts = (int)std::max<size_t>(1, std::min<size_t>((size_t)std::max(1, parts), n / min_piece));
+	std::vector<std::thread> th;
+	th.reserve((size_t)parts - 1);
+	int k = 1;
+	for (; k < parts; k++) {
+		try {
+			th.emplace_back([&fn, n, parts, k] { fn(n * k / parts, n * (k + 1) / parts, k); });
+		} catch (const std::system_error &) {
+			break;
+		}
+	}
+	for (int j = k; j < parts; j++)
+		fn(n * j / parts, n * (j + 1) / parts, j);
+	fn(0, n / parts, 0);
+	for (std::thread &t : th)
+		t.join();
+}
 
 /* The pallet plane by RANSAC on a subsample (normal within 25 degrees of z), refined by least squares. */
 static Pose fit_pallet(const cl_cloud *c, double eps, uint64_t seed)
@@ -172,25 +197,40 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 				s.raw[3 * (size_t)k + 2] = q[2];
 			}
 	}
-	/* outliers: too few raw points in the 3x3x3 block around a voxel, relative to the median block */
+	/* outliers: too few raw points in the 3x3x3 block around a voxel, relative to the median block; and, while
+	 * there, each voxel's 13 forward neighbours (half the 26: each pair once) within the cluster radius, for
+	 * the clustering below */
+	const double rad = cl_match_cluster_radius(&prm), rad2 = rad * rad;
 	std::vector<uint32_t> block(nv, 0);
-	for (size_t v = 0; v < nv; v++) {
-		const int32_t *c = &s.vix[3 * v];
-		uint32_t b = 0;
-		for (int dz = -1; dz <= 1; dz++)
-			for (int dy = -1; dy <= 1; dy++)
-				for (int dx = -1; dx <= 1; dx++) {
-					int32_t u = s.hash.find(vox_key(c[0] + dx, c[1] + dy, c[2] + dz));
-					if (u >= 0)
+	std::vector<int32_t> fwd(13 * nv, -1);
+	split_run(nv, prm.threads, 1024, [&](size_t b0, size_t e0, int) {
+		for (size_t v = b0; v < e0; v++) {
+			const int32_t *c = &s.vix[3 * v];
+			const float *pc = &s.vc[3 * v];
+			uint32_t b = 0;
+			int nf = 0;
+			for (int dz = -1; dz <= 1; dz++)
+				for (int dy = -1; dy <= 1; dy++)
+					for (int dx = -1; dx <= 1; dx++) {
+						int32_t u = s.hash.find(vox_key(c[0] + dx, c[1] + dy, c[2] + dz));
+						if (u < 0)
+							continue;
 						b += cnt[u];
-				}
-		block[v] = b;
-	}
+						if (!(dz > 0 || (dz == 0 && (dy > 0 || (dy == 0 && dx > 0)))))
+							continue;
+						const float *pu = &s.vc[3 * (size_t)u];
+						double d2 = (pc[0] - pu[0]) * (pc[0] - pu[0]) + (pc[1] - pu[1]) * (pc[1] - pu[1]) +
+							    (pc[2] - pu[2]) * (pc[2] - pu[2]);
+						if (d2 <= rad2)
+							fwd[13 * v + nf++] = u;
+					}
+			block[v] = b;
+		}
+	});
 	/* and voxels holding too few points of their own (stray points beside a surface). The references are
 	 * point-weighted medians (the population of the voxel a typical point lies in), so that scattered
 	 * outliers, each alone in its voxel, cannot drag the reference down however many voxels they fill. */
-	auto weighted_median = [&](const std::vector<uint32_t> &val) {
-		std::vector<std::pair<uint32_t, uint32_t>> vw(nv);
+	auto weighted_median = [&](const std::vector<uint32_t> &val, std::vector<std::pair<uint32_t, uint32_t>> &vw) {
 		uint64_t total = 0;
 		for (size_t v = 0; v < nv; v++) {
 			vw[v] = { val[v], cnt[v] };
@@ -210,8 +250,9 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 		med = ref->block;
 		medc = ref->count;
 	} else {
-		med = nv ? weighted_median(block) : 0;
-		medc = nv ? weighted_median(cnt) : 0;
+		std::vector<std::pair<uint32_t, uint32_t>> vw(nv);
+		med = nv ? weighted_median(block, vw) : 0;
+		medc = nv ? weighted_median(cnt, vw) : 0;
 		if (ref) {
 			ref->block = med;
 			ref->count = medc;
@@ -225,29 +266,19 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 	std::vector<char> good(nv);
 	for (size_t v = 0; v < nv; v++)
 		good[v] = block[v] >= bmin && cnt[v] >= cmin;
-	const double rad = cl_match_cluster_radius(&prm), rad2 = rad * rad;
 	for (size_t v = 0; v < nv; v++) {
 		if (!good[v])
 			continue;
-		const int32_t *c = &s.vix[3 * v];
-		const float *pc = &s.vc[3 * v];
-		for (int dz = -1; dz <= 1; dz++)
-			for (int dy = -1; dy <= 1; dy++)
-				for (int dx = -1; dx <= 1; dx++) {
-					if (!(dz > 0 || (dz == 0 && (dy > 0 || (dy == 0 && dx > 0)))))
-						continue;
-					int32_t u = s.hash.find(vox_key(c[0] + dx, c[1] + dy, c[2] + dz));
-					if (u < 0 || !good[u])
-						continue;
-					const float *pu = &s.vc[3 * (size_t)u];
-					double d2 = (pc[0] - pu[0]) * (pc[0] - pu[0]) + (pc[1] - pu[1]) * (pc[1] - pu[1]) +
-						    (pc[2] - pu[2]) * (pc[2] - pu[2]);
-					if (d2 > rad2)
-						continue;
-					int a = uf_find(parent, (int32_t)v), b = uf_find(parent, u);
-					if (a != b)
-						parent[std::max(a, b)] = std::min(a, b);
-				}
+		for (int k = 0; k < 13; k++) {
+			int32_t u = fwd[13 * v + k];
+			if (u < 0)
+				break;
+			if (!good[u])
+				continue;
+			int a = uf_find(parent, (int32_t)v), b = uf_find(parent, u);
+			if (a != b)
+				parent[std::max(a, b)] = std::min(a, b);
+		}
 	}
 	std::vector<int32_t> root_cluster(nv, -1);
 	std::vector<std::vector<int32_t>> groups;
@@ -297,8 +328,7 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 		if (ix < 0 || iy < 0 || ix >= s.hnx || iy >= s.hny)
 			return;
 		float &h = s.hmax[(size_t)iy * s.hnx + ix];
-		if (!(h >= q[2]))
-			h = q[2];
+		h = std::fmax(h, q[2]); /* branch-free (NaN: none yet): with the scan's noise a branch is a coin toss */
 	};
 	for (size_t v = 0; v < nv; v++)
 		if (s.vcluster[v] >= 0)
