@@ -978,7 +978,10 @@ void polish(const Matcher &mt, int mi, const Scene &s, int face, const Found &fo
 	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 	drop_owned(mt, found, f.pts);
 	n = f.pts.size() / 3;
-	icp_both_ways(m, f.pts, f.T, 5, std::max(0.3, p.inlier_mm), rest);
+	/* three steps: the later ones keep moving the same way, 0.01-0.02 mm a step, and both benchmarks' errors grow
+	 * with them (bench_match translation median 0.046 mm after 3, 0.050 after 5; the rendered scans 0.063 and
+	 * 0.068): a bias of the outline term that is not understood yet, and two steps of time */
+	icp_both_ways(m, f.pts, f.T, 3, std::max(0.3, p.inlier_mm), rest);
 	Pose Ti = f.T.inverse();
 	double ss = 0;
 	int in = 0;
