@@ -8,7 +8,8 @@
 // 10 mm of the truth's and its rotation within 10 deg of one of the truth's symmetric equivalents (docs/models.md);
 // anything else is a false positive. Errors are over true positives (cl_match_pose_error: modulo symmetry), and
 // apart over the "pickable" ones, not flagged ambiguous (the daemon never picks an ambiguous fit).
-// Times: wall time of cl_match_run on 2 threads, and the process CPU time it used.
+// Times: wall time of cl_match_run on 2 threads, and the process CPU time it used; of each scene the median of
+// BENCH_REPEAT (3) runs, which must all give the same answer.
 //
 // usage: bench_match [SCENES_DIR] [--models DIR] [--max-scenes N] [--no-sweep]
 #include "clampless/error.h"
@@ -149,16 +150,50 @@ int model_index(const cl_match *m, const std::string &name)
 	return -1;
 }
 
+/* Two runs' answers alike, field by field (the matcher is deterministic for a given seed). */
+bool same_answer(const cl_match_result &a, const cl_match_result &b)
+{
+	if (a.n_detections != b.n_detections || a.unknown_clusters != b.unknown_clusters)
+		return false;
+	for (size_t i = 0; i < a.n_detections; i++) {
+		const cl_detection &x = a.detections[i], &y = b.detections[i];
+		if (x.model != y.model || memcmp(&x.T_P_M, &y.T_P_M, sizeof x.T_P_M) != 0 || x.rms_mm != y.rms_mm ||
+		    x.confidence != y.confidence || x.yaw_slack_deg != y.yaw_slack_deg || x.ambiguous != y.ambiguous)
+			return false;
+	}
+	return true;
+}
+
+/* Each scene is matched `repeats` times (BENCH_REPEAT, 3 by default): its time is the median run's (this shared
+ * machine's noise is larger than the differences worth measuring), and every run must give the first's answer. */
 bool run_all(cl_match *m, const std::vector<Scene> &scenes, Summary &s, bool verbose)
 {
+	const int repeats = getenv("BENCH_REPEAT") ? std::max(1, atoi(getenv("BENCH_REPEAT"))) : 3;
 	for (const Scene &sc : scenes) {
 		cl_match_result r;
-		double c0 = cpu_now_ms();
-		if (cl_match_run(m, &sc.cloud, &r) < 0) {
-			fprintf(stderr, "bench_match: %s: %s\n", sc.name.c_str(), cl_err_msg());
-			return false;
+		std::vector<double> wall, cpus;
+		for (int k = 0; k < repeats; k++) {
+			cl_match_result rk;
+			double c0 = cpu_now_ms();
+			if (cl_match_run(m, &sc.cloud, k ? &rk : &r) < 0) {
+				fprintf(stderr, "bench_match: %s: %s\n", sc.name.c_str(), cl_err_msg());
+				return false;
+			}
+			cpus.push_back(cpu_now_ms() - c0);
+			wall.push_back(k ? rk.time_ms : r.time_ms);
+			if (k) {
+				bool same = same_answer(r, rk);
+				cl_match_result_finish(&rk);
+				if (!same) {
+					fprintf(stderr, "bench_match: %s: run %d answered differently from run 1 (not deterministic)\n",
+						sc.name.c_str(), k + 1);
+					cl_match_result_finish(&r);
+					return false;
+				}
+			}
 		}
-		double cpu = cpu_now_ms() - c0;
+		double cpu = quantile(cpus, 0.5);
+		r.time_ms = quantile(wall, 0.5);
 		s.time_ms.push_back(r.time_ms);
 		s.cpu_ms.push_back(cpu);
 		if (sc.parts.size() == 8)
