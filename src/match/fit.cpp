@@ -814,10 +814,7 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 	T.R = orthonormalize(T.R);
 }
 
-/* A point's signed distance to the model's surface at the pose whose inverse is Ti and its direction (M): exact on a
- * mesh; on a cloud model the closest-sample grid's (its lateral slack blurs the outline: the slack below comes out
- * wider, never narrower). */
-static bool surface_offset(const Model &m, const Pose &Ti, const float *p, float *d, float n[3])
+bool surface_offset(const Model &m, const Pose &Ti, const float p[3], float *d, float n[3])
 {
 	Vec3 q = Ti * Vec3(p[0], p[1], p[2]);
 	float qq[3] = { (float)q[0], (float)q[1], (float)q[2] }, c[3];
@@ -946,13 +943,8 @@ void drop_owned(const Matcher &mt, const Found &found, std::vector<float> &pts)
 			Vec3 p(pts[i], pts[i + 1], pts[i + 2]);
 			bool owned = false;
 			if ((p - oc).squaredNorm() <= r2) {
-				Vec3 q = Oi * p;
-				float qq[3] = { (float)q[0], (float)q[1], (float)q[2] }, c[3], n[3], d;
-				Corr cr;
-				if (!o.stri.empty())
-					owned = closest_on_mesh(o, qq, c, n, &d) && std::fabs(d) < 0.3f;
-				else
-					owned = corr(o, qq[0], qq[1], qq[2], &cr) && cr.dist < 0.3f;
+				float d, n[3];
+				owned = surface_offset(o, Oi, &pts[i], &d, n) && std::fabs(d) < 0.3f;
 			}
 			if (!owned) {
 				pts[w] = pts[i];

@@ -305,12 +305,8 @@ int cl_match_yaw_slack(const cl_match *m, int model, const cl_cloud *cloud, cons
 		const float *p = &cloud->xyz[3 * i];
 		if (!(p[2] > m->mt.p.pallet_eps_mm) || (Vec3(p[0], p[1], p[2]) - c).squaredNorm() > r2)
 			continue;
-		Vec3 q = Ti * Vec3(p[0], p[1], p[2]);
-		float qq[3] = { (float)q[0], (float)q[1], (float)q[2] }, cp[3], n[3], d;
-		Corr cr;
-		bool near = md.stri.empty() ? corr(md, qq[0], qq[1], qq[2], &cr) && cr.dist <= 1
-					    : closest_on_mesh(md, qq, cp, n, &d) && std::fabs(d) <= 1;
-		if (near)
+		float d, n[3];
+		if (surface_offset(md, Ti, p, &d, n) && std::fabs(d) <= 1)
 			pts.insert(pts.end(), p, p + 3);
 	}
 	*deg = yaw_slack(md, pts, T);

@@ -279,6 +279,10 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
  * clearly worse, each turned pose shifted in x, y to suit them best: the yaw the data leave free (deg; probes
  * 0.1 .. 12.8 doubling, 0 when the first is told apart; 0 for a part round about a vertical axis). At most 256
  * points, evenly: a few milliseconds a part. */
+/* A point p's signed distance to the model's surface at the pose whose inverse is Ti, and its direction (M): exact
+ * on a mesh; on a cloud model the closest-sample grid's (its lateral slack blurs the outline: the yaw slack comes
+ * out wider, never narrower). False outside the model's grid. */
+bool surface_offset(const Model &m, const Pose &Ti, const float p[3], float *d, float n[3]);
 double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T);
 
 /* The resting face a pose came from (face >= 0), or nullptr for a free pose. */
