@@ -139,6 +139,19 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 		}
 	};
 	size_t cap = s.hash.keys.size() / 2 - 8;
+	/* a scan's consecutive points mostly share a voxel: the run's key spares the hash, and the run's count and
+	 * sums stay in registers until it ends (adding into the arrays point by point waits on the last store) */
+	uint64_t run_key = ~(uint64_t)0;
+	int32_t run_v = -1;
+	uint32_t run_n = 0;
+	double run_s[3] = { 0, 0, 0 };
+	auto end_run = [&]() {
+		if (run_v < 0)
+			return;
+		cnt[(size_t)run_v] += run_n;
+		for (int d = 0; d < 3; d++)
+			sum[3 * (size_t)run_v + d] += run_s[d];
+	};
 	for (size_t i = 0; i < n; i++) {
 		float q[3];
 		toq(i, q);
@@ -151,30 +164,38 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 		double fx = std::floor(q[0] * inv), fy = std::floor(q[1] * inv), fz = std::floor(q[2] * inv);
 		if (std::fabs(fx) > lim || std::fabs(fy) > lim || std::fabs(fz) > lim)
 			continue;
-		if (cnt.size() >= cap) { /* more voxels than the table was sized for: grow it */
-			VoxHash h2;
-			h2.reserve(2 * cnt.size());
-			for (size_t k = 0; k < s.hash.keys.size(); k++)
-				if (s.hash.keys[k]) {
-					bool ins;
-					h2.insert(s.hash.keys[k] - 1, s.hash.vals[k], &ins);
-				}
-			s.hash = std::move(h2);
-			cap = s.hash.keys.size() / 2 - 8;
+		const uint64_t key = vox_key((int64_t)fx, (int64_t)fy, (int64_t)fz);
+		if (key != run_key) {
+			end_run();
+			if (cnt.size() >= cap) { /* more voxels than the table was sized for: grow it */
+				VoxHash h2;
+				h2.reserve(2 * cnt.size());
+				for (size_t k = 0; k < s.hash.keys.size(); k++)
+					if (s.hash.keys[k]) {
+						bool ins;
+						h2.insert(s.hash.keys[k] - 1, s.hash.vals[k], &ins);
+					}
+				s.hash = std::move(h2);
+				cap = s.hash.keys.size() / 2 - 8;
+			}
+			bool ins = false;
+			run_v = s.hash.insert(key, (int32_t)cnt.size(), &ins);
+			run_key = key;
+			run_n = 0;
+			run_s[0] = run_s[1] = run_s[2] = 0;
+			if (ins) {
+				cnt.push_back(0);
+				sum.insert(sum.end(), { 0.0, 0.0, 0.0 });
+				s.vix.insert(s.vix.end(), { (int32_t)fx, (int32_t)fy, (int32_t)fz });
+			}
 		}
-		bool ins = false;
-		int32_t v = s.hash.insert(vox_key((int64_t)fx, (int64_t)fy, (int64_t)fz), (int32_t)cnt.size(), &ins);
-		if (ins) {
-			cnt.push_back(0);
-			sum.insert(sum.end(), { 0.0, 0.0, 0.0 });
-			s.vix.insert(s.vix.end(), { (int32_t)fx, (int32_t)fy, (int32_t)fz });
-		}
-		cnt[v]++;
-		sum[3 * v] += q[0];
-		sum[3 * v + 1] += q[1];
-		sum[3 * v + 2] += q[2];
-		pv[i] = v;
+		run_n++;
+		run_s[0] += q[0];
+		run_s[1] += q[1];
+		run_s[2] += q[2];
+		pv[i] = run_v;
 	}
+	end_run();
 	size_t nv = cnt.size();
 	s.vc.resize(3 * nv);
 	for (size_t v = 0; v < nv; v++)
@@ -197,51 +218,97 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 				s.raw[3 * (size_t)k + 2] = q[2];
 			}
 	}
+	const double rad = cl_match_cluster_radius(&prm), rad2 = rad * rad;
+	/* the voxels by column (x, y), each column's by height: a voxel's 26 neighbours are then in 9 short runs,
+	 * found with 9 look-ups a column instead of 27 a voxel */
+	VoxHash colhash;
+	colhash.reserve(nv);
+	std::vector<int32_t> vcol(nv);
+	std::vector<uint32_t> cstart(1, 0);
+	for (size_t v = 0; v < nv; v++) {
+		bool ins;
+		vcol[v] = colhash.insert(vox_key(s.vix[3 * v], s.vix[3 * v + 1], 0), (int32_t)cstart.size() - 1, &ins);
+		if (ins)
+			cstart.push_back(0);
+		cstart[(size_t)vcol[v] + 1]++;
+	}
+	const size_t ncol = cstart.size() - 1;
+	for (size_t c = 0; c < ncol; c++)
+		cstart[c + 1] += cstart[c];
+	std::vector<int32_t> cvox(nv);
+	{
+		std::vector<uint32_t> fill(cstart.begin(), cstart.end() - 1);
+		for (size_t v = 0; v < nv; v++)
+			cvox[fill[(size_t)vcol[v]]++] = (int32_t)v;
+	}
+	auto vz = [&](int32_t v) { return s.vix[3 * (size_t)v + 2]; };
+	for (size_t c = 0; c < ncol; c++) /* a column holds a few voxels: insertion sort */
+		for (uint32_t a = cstart[c] + 1; a < cstart[c + 1]; a++)
+			for (uint32_t b = a; b > cstart[c] && vz(cvox[b - 1]) > vz(cvox[b]); b--)
+				std::swap(cvox[b - 1], cvox[b]);
 	/* outliers: too few raw points in the 3x3x3 block around a voxel, relative to the median block; and, while
 	 * there, each voxel's 13 forward neighbours (half the 26: each pair once) within the cluster radius, for
 	 * the clustering below */
-	const double rad = cl_match_cluster_radius(&prm), rad2 = rad * rad;
 	std::vector<uint32_t> block(nv, 0);
 	std::vector<int32_t> fwd(13 * nv, -1);
-	split_run(nv, prm.threads, 1024, [&](size_t b0, size_t e0, int) {
-		for (size_t v = b0; v < e0; v++) {
-			const int32_t *c = &s.vix[3 * v];
-			const float *pc = &s.vc[3 * v];
-			uint32_t b = 0;
-			int nf = 0;
-			for (int dz = -1; dz <= 1; dz++)
-				for (int dy = -1; dy <= 1; dy++)
-					for (int dx = -1; dx <= 1; dx++) {
-						int32_t u = s.hash.find(vox_key(c[0] + dx, c[1] + dy, c[2] + dz));
-						if (u < 0)
-							continue;
-						b += cnt[u];
+	split_run(ncol, prm.threads, 256, [&](size_t b0, size_t e0, int) {
+		for (size_t c = b0; c < e0; c++) {
+			const int32_t cx = s.vix[3 * (size_t)cvox[cstart[c]]], cy = s.vix[3 * (size_t)cvox[cstart[c]] + 1];
+			int32_t nb[9];
+			uint32_t lo[9];
+			for (int j = 0; j < 9; j++) {
+				nb[j] = colhash.find(vox_key(cx + j % 3 - 1, cy + j / 3 - 1, 0));
+				lo[j] = nb[j] >= 0 ? cstart[(size_t)nb[j]] : 0;
+			}
+			for (uint32_t a = cstart[c]; a < cstart[c + 1]; a++) {
+				const int32_t v = cvox[a], z = vz(v);
+				const float *pc = &s.vc[3 * (size_t)v];
+				uint32_t b = 0;
+				int nf = 0;
+				for (int j = 0; j < 9; j++) {
+					if (nb[j] < 0)
+						continue;
+					const int dx = j % 3 - 1, dy = j / 3 - 1;
+					const uint32_t end = cstart[(size_t)nb[j] + 1];
+					while (lo[j] < end && vz(cvox[lo[j]]) < z - 1) /* heights rise with a */
+						lo[j]++;
+					for (uint32_t k = lo[j]; k < end; k++) {
+						const int32_t u = cvox[k], dz = vz(u) - z;
+						if (dz > 1)
+							break;
+						b += cnt[(size_t)u];
 						if (!(dz > 0 || (dz == 0 && (dy > 0 || (dy == 0 && dx > 0)))))
 							continue;
 						const float *pu = &s.vc[3 * (size_t)u];
 						double d2 = (pc[0] - pu[0]) * (pc[0] - pu[0]) + (pc[1] - pu[1]) * (pc[1] - pu[1]) +
 							    (pc[2] - pu[2]) * (pc[2] - pu[2]);
 						if (d2 <= rad2)
-							fwd[13 * v + nf++] = u;
+							fwd[13 * (size_t)v + nf++] = u;
 					}
-			block[v] = b;
+				}
+				block[(size_t)v] = b;
+			}
 		}
 	});
 	/* and voxels holding too few points of their own (stray points beside a surface). The references are
 	 * point-weighted medians (the population of the voxel a typical point lies in), so that scattered
 	 * outliers, each alone in its voxel, cannot drag the reference down however many voxels they fill. */
-	auto weighted_median = [&](const std::vector<uint32_t> &val, std::vector<std::pair<uint32_t, uint32_t>> &vw) {
+	auto weighted_median = [&](const std::vector<uint32_t> &val) {
+		/* the values are point counts (at most n): a histogram of the weights, not a sort */
+		uint32_t vmax = 0;
 		uint64_t total = 0;
 		for (size_t v = 0; v < nv; v++) {
-			vw[v] = { val[v], cnt[v] };
+			vmax = std::max(vmax, val[v]);
 			total += cnt[v];
 		}
-		std::sort(vw.begin(), vw.end());
+		std::vector<uint64_t> w((size_t)vmax + 1, 0);
+		for (size_t v = 0; v < nv; v++)
+			w[val[v]] += cnt[v];
 		uint64_t acc = 0;
-		for (const auto &x : vw) {
-			acc += x.second;
+		for (uint32_t x = 0; x <= vmax; x++) {
+			acc += w[x];
 			if (2 * acc >= total)
-				return (double)x.first;
+				return (double)x;
 		}
 		return 0.0;
 	};
@@ -250,9 +317,8 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 		med = ref->block;
 		medc = ref->count;
 	} else {
-		std::vector<std::pair<uint32_t, uint32_t>> vw(nv);
-		med = nv ? weighted_median(block, vw) : 0;
-		medc = nv ? weighted_median(cnt, vw) : 0;
+		med = nv ? weighted_median(block) : 0;
+		medc = nv ? weighted_median(cnt) : 0;
 		if (ref) {
 			ref->block = med;
 			ref->count = medc;
@@ -328,7 +394,7 @@ int scene_build(Scene &s, const cl_match_params &prm, const cl_cloud *cloud, Out
 		if (ix < 0 || iy < 0 || ix >= s.hnx || iy >= s.hny)
 			return;
 		float &h = s.hmax[(size_t)iy * s.hnx + ix];
-		h = std::fmax(h, q[2]); /* branch-free (NaN: none yet): with the scan's noise a branch is a coin toss */
+		h = !(h >= q[2]) ? q[2] : h; /* a select, not a branch (with the scan's noise a coin toss); NaN: none yet */
 	};
 	for (size_t v = 0; v < nv; v++)
 		if (s.vcluster[v] >= 0)
