@@ -3,8 +3,6 @@
 
 #include "clampless/log.h"
 
-#include <flann/flann.hpp>
-
 #include <algorithm>
 #include <cstdlib>
 #include <random>
@@ -686,36 +684,27 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 	size_t n = pts.size() / 3;
 	if (n < 10)
 		return;
-	std::vector<float> data(pts);
-	flann::Matrix<float> dm(data.data(), n, 3);
-	flann::Index<flann::L2_Simple<float>> kd(dm, flann::KDTreeSingleIndexParams(10));
-	kd.buildIndex();
-	flann::SearchParams sp(-1);
-	sp.cores = 1;
+	/* outline samples match scene points within 2 dmax (see below) */
+	PointGrid grid;
+	grid.build(pts.data(), n, (float)(2 * dmax));
 	std::vector<size_t> es;
 	for (size_t i = 0; i < m.edge.size(); i++)
 		if (m.edge[i])
 			es.push_back(i);
 	size_t estep = std::max<size_t>(1, es.size() / 3000);
-	/* the scan's spacing (median distance to the nearest other point) sets the outline's hinge */
+	/* the scan's spacing (median distance to the nearest other point) sets the outline's hinge; a scan sparser
+	 * than the search reach (a point's nearest farther than 2 dmax) hinges at 0.7 of that reach */
 	float hinge;
 	{
-		size_t ns = std::min<size_t>(n, 200), st = std::max<size_t>(1, n / ns);
-		std::vector<float> q2;
-		for (size_t i = 0; i < n && q2.size() < 3 * ns; i += st)
-			q2.insert(q2.end(), &pts[3 * i], &pts[3 * i] + 3);
-		size_t nq2 = q2.size() / 3;
-		std::vector<int> i2(2 * nq2);
-		std::vector<float> d2(2 * nq2);
-		flann::Matrix<float> qm(q2.data(), nq2, 3);
-		flann::Matrix<int> im(i2.data(), nq2, 2);
-		flann::Matrix<float> dmm(d2.data(), nq2, 2);
-		kd.knnSearch(qm, im, dmm, 2, sp);
+		const size_t ns = std::min<size_t>(n, 200), st = std::max<size_t>(1, n / ns);
 		std::vector<float> dd;
-		for (size_t i = 0; i < nq2; i++)
-			dd.push_back(std::sqrt(d2[2 * i + 1]));
+		for (size_t i = 0; i < n && dd.size() < ns; i += st) {
+			float d2;
+			dd.push_back(grid.nearest(&pts[3 * i], &d2, (int64_t)i) >= 0 ? std::sqrt(d2) : INFINITY);
+		}
 		std::nth_element(dd.begin(), dd.begin() + dd.size() / 2, dd.end());
-		hinge = dd.empty() ? 0.3f : 0.7f * dd[dd.size() / 2];
+		const float med = dd.empty() ? 0.3f / 0.7f : dd[dd.size() / 2];
+		hinge = 0.7f * (std::isfinite(med) ? med : (float)(2 * dmax));
 	}
 	Vec3 c = Vec3::Zero();
 	for (size_t i = 0; i < n; i++)
@@ -779,10 +768,8 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 		if (nq) {
 			nn.assign(nq, -1);
 			nd.assign(nq, 0);
-			flann::Matrix<float> qm(qbuf.data(), nq, 3);
-			flann::Matrix<int> im(nn.data(), nq, 1);
-			flann::Matrix<float> dmm(nd.data(), nq, 1);
-			kd.knnSearch(qm, im, dmm, 1, sp);
+			for (size_t k = 0; k < nq; k++)
+				nn[k] = grid.nearest(&qbuf[3 * k], &nd[k]);
 			/* weight the outline like the scene points it stands for */
 			float wo = (float)std::max(1.0, 0.5 * (double)used / std::max<size_t>(1, nq));
 			for (size_t k = 0; k < nq; k++) {

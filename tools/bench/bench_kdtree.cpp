@@ -18,11 +18,17 @@
 // Both libraries get the same data; their results must agree (every neighbour's distance to 1e-5 mm, rank by
 // rank, and each reported distance must be the true distance to the reported index; different indices at
 // equal distances are ties, counted but allowed). Any mismatch: exit 1.
+// B once more with clm::PointGrid (src/match/match_private.hpp), the bucket grid that replaced FLANN in
+// icp_both_ways: the same queries against FLANN's answers, each the same distance where FLANN's nearest is
+// within the ICP's 1 mm reach and "none" only where it is beyond the grid's cube; timed against FLANN, build
+// included (bench: kdtree.grid_icp_scene_speedup). FLANN stays at model load (A).
 // Times: median of the repetitions (A 9, B 101; the libraries alternate) of the whole workload, kd-tree build
 // included, std::chrono::steady_clock; query buffers and query points are prepared outside the timed region.
 // Data: std::mt19937 seeded 1, so runs are repeatable.
 //
 // usage: bench_kdtree (no arguments; prints bench: lines, then a verdict line)
+#include "../../src/match/match_private.hpp" /* clm::PointGrid */
+
 #include <flann/flann.hpp>
 #include <nanoflann.hpp>
 
@@ -79,6 +85,7 @@ struct Result {
 
 struct Check {
 	long compared = 0, mismatches = 0, ties = 0;
+	long grid_compared = 0, grid_mismatches = 0;
 };
 
 double true_dist(const std::vector<float> &data, const float *q, size_t i)
@@ -298,6 +305,55 @@ double nano_icp(const IcpData &D, IcpResult &R, double *build_ms)
 	return ms_since(t0);
 }
 
+/* B with the matcher's own bucket grid (fit.cpp's icp_both_ways since it replaced FLANN there): nearest within
+ * the search reach only, 1 mm (2 x the default inlier distance 0.5 mm), which is all the ICP asks for. */
+const float GRID_REACH = 1.0f;
+
+double grid_icp(const IcpData &D, IcpResult &R, double *build_ms)
+{
+	Clock::time_point t0 = Clock::now();
+	clm::PointGrid g;
+	g.build(D.scene.data(), D.scene.size() / 3, GRID_REACH);
+	*build_ms = ms_since(t0);
+	const size_t n2 = D.q2.size() / 3, st = std::max<size_t>(1, (D.scene.size() / 3) / n2);
+	for (size_t i = 0; i < n2; i++) /* the 2-NN's second: the nearest other point (the queries are points) */
+		R.nn2.ni[2 * i + 1] = (uint32_t)g.nearest(&D.q2[3 * i], &R.nn2.nd[2 * i + 1], (int64_t)(i * st));
+	for (int r = 0; r < ICP_ROUNDS; r++) {
+		const std::vector<float> &q = D.rounds[r];
+		for (size_t i = 0; i < q.size() / 3; i++)
+			R.nn1[r].ni[i] = (uint32_t)g.nearest(&q[3 * i], &R.nn1[r].nd[i]);
+	}
+	return ms_since(t0);
+}
+
+/* The grid against FLANN's answers (in fi/fd): the same distance where FLANN's is within the reach, none found
+ * where it is beyond the grid's cube side. */
+void compare_grid(const IcpData &D, const IcpResult &R, const clm::PointGrid &g, Check &c)
+{
+	const float side2 = g.h2, reach2 = GRID_REACH * GRID_REACH;
+	auto one = [&](const float *q, int fi, float fd, uint32_t gi, float gd, const char *what, size_t k) {
+		c.grid_compared++;
+		bool found = (int32_t)gi >= 0, ok;
+		if (fd <= reach2)
+			ok = found && std::fabs(std::sqrt((double)gd) - std::sqrt((double)fd)) <= 1e-5 &&
+			     std::fabs(std::sqrt((double)gd) - true_dist(D.scene, q, gi)) <= 1e-5;
+		else
+			ok = !found ? fd > side2 : std::fabs(std::sqrt((double)gd) - std::sqrt((double)fd)) <= 1e-5;
+		(void)fi;
+		if (!ok) {
+			if (c.grid_mismatches < 5)
+				fprintf(stderr, "bench_kdtree: %s: query %zu: FLANN and the grid disagree\n", what, k);
+			c.grid_mismatches++;
+		}
+	};
+	for (size_t i = 0; i < D.q2.size() / 3; i++)
+		one(&D.q2[3 * i], R.nn2.fi[2 * i + 1], R.nn2.fd[2 * i + 1], R.nn2.ni[2 * i + 1], R.nn2.nd[2 * i + 1],
+		    "icp 2-NN", i);
+	for (int r = 0; r < ICP_ROUNDS; r++)
+		for (size_t i = 0; i < D.rounds[r].size() / 3; i++)
+			one(&D.rounds[r][3 * i], R.nn1[r].fi[i], R.nn1[r].fd[i], R.nn1[r].ni[i], R.nn1[r].nd[i], "icp 1-NN", i);
+}
+
 struct Times {
 	std::vector<double> flann, nano, flann_build, nano_build;
 };
@@ -344,6 +400,20 @@ int run()
 		tb.flann_build.push_back(bf);
 		tb.nano_build.push_back(bn);
 	}
+	/* the grid: checked against FLANN's answers, then timed against FLANN alternately */
+	{
+		flann_icp(D, rb, &b);
+		grid_icp(D, rb, &b);
+		clm::PointGrid g;
+		g.build(D.scene.data(), D.scene.size() / 3, GRID_REACH);
+		compare_grid(D, rb, g, check);
+	}
+	std::vector<double> tg, tf2;
+	for (int i = 0; i < reps_b; i++) {
+		double bg;
+		tf2.push_back(flann_icp(D, rb, &bg));
+		tg.push_back(grid_icp(D, rb, &bg));
+	}
 	size_t nout = 0;
 	for (int r = 0; r < ICP_ROUNDS; r++)
 		nout += D.rounds[r].size() / 3;
@@ -364,15 +434,28 @@ int run()
 	printf("bench: kdtree.icp_scene_speedup %.2f x\n", sb);
 	printf("bench: kdtree.flann_icp_scene_build_ms %.3f ms\n", median(tb.flann_build));
 	printf("bench: kdtree.nanoflann_icp_scene_build_ms %.3f ms\n", median(tb.nano_build));
+	const double gb = median(tg), fb2 = median(tf2);
+	printf("bench: kdtree.grid_icp_scene_ms %.3f ms\n", gb);
+	printf("bench: kdtree.grid_icp_scene_speedup %.2f x\n", fb2 / gb);
+	printf("bench: kdtree.grid_queries_compared %ld count\n", check.grid_compared);
+	printf("bench: kdtree.grid_mismatches %ld count\n", check.grid_mismatches);
 	printf("bench: kdtree.queries_compared %ld count\n", check.compared);
 	printf("bench: kdtree.index_ties %ld count\n", check.ties);
 	printf("bench: kdtree.mismatches %ld count\n", check.mismatches);
+	if (check.grid_mismatches) {
+		printf("# kdtree: FLANN and the grid disagree on %ld of %ld queries\n", check.grid_mismatches,
+		       check.grid_compared);
+		return 1;
+	}
 	if (check.mismatches) {
 		printf("# kdtree: FLANN and nanoflann disagree on %ld of %ld queries: the timings compare different "
 		       "work\n",
 		       check.mismatches, check.compared);
 		return 1;
 	}
+	printf("# kdtree: the bucket grid is %.2fx FLANN on the ICP scene side, same answers within its reach (%s the "
+	       "2x bar): icp_both_ways uses it\n",
+	       fb2 / gb, fb2 / gb >= 2 ? "clears" : "does not clear");
 	const bool ok_a = sa >= 2, ok_b = sb >= 2;
 	printf("# kdtree: nanoflann is %.2fx FLANN on model load (%s the 2x bar) and %.2fx on the ICP scene side "
 	       "(%s the 2x bar): %s\n",
