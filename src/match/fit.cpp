@@ -499,13 +499,11 @@ static bool vote_offset(const RestFace &f, const std::vector<Vec3> &pr, double *
 }
 
 /* Hypotheses for one model on one region, each after a short ICP on a subsample, best first, distinct. */
-void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int32_t> &region, std::vector<Cand> &out,
-		bool vote_all)
+void hypotheses(const Matcher &mt, int mi, const Scene &s, const std::vector<int32_t> &region, const RegionStats &rs,
+		const std::vector<float> &sub, std::vector<Cand> &out, bool vote_all)
 {
 	const Model &m = mt.models[mi];
 	const cl_match_params &p = mt.p;
-	RegionStats rs = region_stats(s, region);
-	std::vector<float> sub = centroids(s, region, 150);
 	size_t ns = sub.size() / 3;
 	const double vox = s.voxel, tau = std::max(1.0, 0.5 * vox);
 	size_t rcells = rs.ncells; /* to tell a whole part from a fragment */
@@ -1164,6 +1162,10 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 				break;
 			const std::vector<int32_t> &region = pass == 2 ? joined : A;
 			size_t before = cands.size();
+			/* the region's statistics and its 150 centroids for the short ICPs: once for all models */
+			bool have_stats = false;
+			RegionStats rs;
+			std::vector<float> sub;
 			for (int mi = 0; mi < (int)mt.models.size(); mi++) {
 				const Model &m = mt.models[mi];
 				if (pass == 2 && mi != cands[fallback].model)
@@ -1180,7 +1182,12 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 					min_cells = min_cells ? std::min(min_cells, f.mcells) : f.mcells;
 				if ((double)region.size() < 0.7 * p.min_coverage * min_cells)
 					continue;
-				hypotheses(mt, mi, s, region, cands, pass == 1);
+				if (!have_stats) {
+					rs = region_stats(s, region);
+					sub = centroids(s, region, 150);
+					have_stats = true;
+				}
+				hypotheses(mt, mi, s, region, rs, sub, cands, pass == 1);
 			}
 			if (cands.size() == before)
 				continue;
