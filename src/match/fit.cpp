@@ -222,16 +222,19 @@ void view_check(const Model &m, const Scene &s, const Pose &T, ViewCheck *out)
 		return;
 	const double inv = 1.0 / s.voxel;
 	size_t n = m.hm.size() / 3;
-	std::vector<float> q(3 * n);
+	/* each sample's cell and height (the cell from its float coordinates, as it always was) */
+	std::vector<int32_t> cxy(2 * n);
+	std::vector<float> qz(n);
 	int x0 = 1 << 30, y0 = 1 << 30, x1 = -(1 << 30), y1 = -(1 << 30);
 	out->min_z = 1e300;
 	for (size_t i = 0; i < n; i++) {
 		Vec3 p = T * Vec3(m.hm[3 * i], m.hm[3 * i + 1], m.hm[3 * i + 2]);
 		out->min_z = std::min(out->min_z, p[2]);
-		q[3 * i] = (float)p[0];
-		q[3 * i + 1] = (float)p[1];
-		q[3 * i + 2] = (float)p[2];
-		int ix = (int)std::floor((p[0] - s.hx0) * inv), iy = (int)std::floor((p[1] - s.hy0) * inv);
+		const float qx = (float)p[0], qy = (float)p[1];
+		qz[i] = (float)p[2];
+		int ix = (int)std::floor((qx - s.hx0) * inv), iy = (int)std::floor((qy - s.hy0) * inv);
+		cxy[2 * i] = ix;
+		cxy[2 * i + 1] = iy;
 		x0 = std::min(x0, ix);
 		y0 = std::min(y0, iy);
 		x1 = std::max(x1, ix);
@@ -246,10 +249,9 @@ void view_check(const Model &m, const Scene &s, const Pose &T, ViewCheck *out)
 		return;
 	std::vector<float> hm((size_t)w * h, NAN);
 	for (size_t i = 0; i < n; i++) {
-		int ix = (int)std::floor((q[3 * i] - s.hx0) * inv) - x0, iy = (int)std::floor((q[3 * i + 1] - s.hy0) * inv) - y0;
-		float &c = hm[(size_t)iy * w + ix];
-		if (!(c >= q[3 * i + 2]))
-			c = q[3 * i + 2];
+		float &c = hm[(size_t)(cxy[2 * i + 1] - y0) * w + (cxy[2 * i] - x0)];
+		if (!(c >= qz[i]))
+			c = qz[i];
 	}
 	auto M = [&](int x, int y) -> float {
 		if (x < 0 || y < 0 || x >= w || y >= h)
