@@ -472,19 +472,26 @@ static bool vote_offset(const RestFace &f, const std::vector<Vec3> &pr, double *
 			}
 		}
 	}
+	/* the peak of the 3x3 box sums: each row's 3-wide sums once, then three rows of those added */
+	std::vector<int> row3((size_t)aw * ah, 0);
+	for (int j = 0; j < ah; j++) {
+		const uint16_t *r = &acc[(size_t)j * aw];
+		int *o = &row3[(size_t)j * aw];
+		for (int i = 1; i + 1 < aw; i++)
+			o[i] = r[i - 1] + r[i] + r[i + 1];
+	}
 	int best = -1, bi = 0, bj = 0;
-	for (int j = 1; j + 1 < ah; j++)
+	for (int j = 1; j + 1 < ah; j++) {
+		const int *r0 = &row3[(size_t)(j - 1) * aw], *r1 = r0 + aw, *r2 = r1 + aw;
 		for (int i = 1; i + 1 < aw; i++) {
-			int sum = 0;
-			for (int dj = -1; dj <= 1; dj++)
-				for (int di = -1; di <= 1; di++)
-					sum += acc[(size_t)(j + dj) * aw + i + di];
+			int sum = r0[i] + r1[i] + r2[i];
 			if (sum > best) {
 				best = sum;
 				bi = i;
 				bj = j;
 			}
 		}
+	}
 	if (best <= 0)
 		return false;
 	double sx = 0, sy = 0, sw = 0;
