@@ -453,6 +453,53 @@ static void one_part_each_model(void **state)
 	}
 }
 
+/* A finer voxel than the default (1 mm, Fig. 6's finest): the shipped plate, bracket and pin, each found where it
+ * is. The models' height-map samples were once thinned to one a mm, which at a 1 mm voxel left holes in a
+ * part's own top view (a plate turned 1.3 deg: bands of empty cells), so its outline cells looked continued by
+ * the scan and the plate's fit was refused. */
+static void fine_voxel_shipped_models(void **state)
+{
+	(void)state;
+	rng_state = 4242;
+	cl_match_params p;
+	cl_match_params_default(&p);
+	p.voxel_mm = 1;
+	cl_match *m;
+	assert_int_equal(cl_match_create(&p, &m), 0);
+	const char *names[3] = { "plate", "bracket", "pin" }, *files[3] = { "config/models/plate.stl",
+									  "config/models/bracket.stl",
+									  "config/models/pin.stl" };
+	for (int i = 0; i < 3; i++)
+		if (cl_match_add_file(m, names[i], files[i], NULL) != i)
+			fail_msg("%s", cl_err_msg());
+	const double yaws[3] = { 1.26, 33, 140 };
+	for (int i = 0; i < 3; i++) {
+		cl_mesh mesh;
+		if (cl_mesh_read(files[i], &mesh) < 0)
+			fail_msg("%s", cl_err_msg());
+		double lo[3], hi[3];
+		assert_int_equal(cl_mesh_bbox(&mesh, lo, hi), 0);
+		part pt = { &mesh, rest(yaws[i], 120, 110) };
+		pt.T_P_M.t[2] = -lo[2]; /* on its z-min face */
+		scan_opts o = default_scan();
+		cl_cloud c;
+		scan(&pt, 1, &o, &c);
+		cl_match_result r;
+		if (cl_match_run(m, &c, &r) < 0)
+			fail_msg("cl_match_run: %s", cl_err_msg());
+		cl_cloud_finish(&c);
+		if (r.n_detections != 1 || r.detections[0].model != i)
+			fail_msg("%s at a 1 mm voxel: %zu detections, %d unknown", names[i], r.n_detections, r.unknown_clusters);
+		double ang, tr;
+		assert_int_equal(cl_match_pose_error(m, i, &r.detections[0].T_P_M, &pt.T_P_M, &ang, &tr), 0);
+		if (tr > 0.2)
+			fail_msg("%s at a 1 mm voxel: error %.3f mm %.3f deg", names[i], tr, ang / DEG);
+		cl_match_result_finish(&r);
+		cl_mesh_finish(&mesh);
+	}
+	cl_match_destroy(m);
+}
+
 static void pallet_with_noise_holes_outliers(void **state)
 {
 	fixture *f = *state;
@@ -967,6 +1014,7 @@ int main(void)
 	const struct CMUnitTest tests[] = {
 		cmocka_unit_test(bad_input),
 		cmocka_unit_test(one_part_each_model),
+		cmocka_unit_test(fine_voxel_shipped_models),
 		cmocka_unit_test(pallet_with_noise_holes_outliers),
 		cmocka_unit_test(touching_parts),
 		cmocka_unit_test(split_by_occlusion),

@@ -197,6 +197,7 @@ static int add_model(cl_match *m, const char *name, const cl_match_symmetry *sym
 	try {
 		Model md;
 		md.name = name;
+		md.hm_cell = std::min(1.0, 0.5 * m->mt.p.voxel_mm);
 		int rc = model_set_symmetry(md, sym);
 		if (rc < 0)
 			return rc;

@@ -102,7 +102,9 @@ struct RestFace {
 struct Model {
 	std::string name;
 	std::vector<float> pts, nrm; /* dense surface samples with unit outward normals, M */
-	std::vector<float> hm;       /* samples thinned to ~1 per mm^2 for height maps, M */
+	std::vector<float> hm;       /* samples thinned to one a hm_cell cube for height maps, M */
+	double hm_cell = 1;          /* mm: half the matcher's voxel, at most 1, so that every voxel-sized cell of a
+				      * top view the part covers holds a sample (a 1 mm voxel left holes) */
 	ClosestGrid grid;
 	std::vector<int32_t> nbr;    /* the 8 nearest samples of each sample (FLANN kd-tree, at load) */
 	std::vector<uint8_t> edge;   /* 1: a sample within ~1 mm of a sharp edge (a neighbour's normal > 30 deg off) */

@@ -351,6 +351,25 @@ static int build_grid(Model &m, double spacing)
 	return 0;
 }
 
+/* The first of the samples in each cell of side `cell` (mm). */
+static std::vector<float> thinned(const std::vector<float> &pts, double cell)
+{
+	const size_t n = pts.size() / 3;
+	const double inv = 1 / cell;
+	VoxHash h;
+	h.reserve(n);
+	std::vector<float> out;
+	for (size_t i = 0; i < n; i++) {
+		const float *p = &pts[3 * i];
+		bool ins = false;
+		h.insert(vox_key((int64_t)std::floor(p[0] * inv), (int64_t)std::floor(p[1] * inv), (int64_t)std::floor(p[2] * inv)),
+			 0, &ins);
+		if (ins)
+			out.insert(out.end(), p, p + 3);
+	}
+	return out;
+}
+
 int model_finish(Model &m, double spacing)
 {
 	size_t n = m.pts.size() / 3;
@@ -380,17 +399,8 @@ int model_finish(Model &m, double spacing)
 	if (r > 2000)
 		return cl_errorf(-CL_ERANGE, "match: model %s: %.0f mm across, larger than 2 m (not in mm?)",
 				 m.name.c_str(), 2 * r);
-	/* thinned samples for height maps: the first sample in each 1 mm cell */
-	VoxHash h;
-	h.reserve(n);
-	m.hm.clear();
-	for (size_t i = 0; i < n; i++) {
-		const float *p = &m.pts[3 * i];
-		bool ins = false;
-		h.insert(vox_key((int64_t)std::floor(p[0]), (int64_t)std::floor(p[1]), (int64_t)std::floor(p[2])), 0, &ins);
-		if (ins)
-			m.hm.insert(m.hm.end(), p, p + 3);
-	}
+	/* thinned samples for height maps */
+	m.hm = thinned(m.pts, m.hm_cell);
 	/* the neighbour graph: 8 nearest samples each (the sample itself excluded), and the edge flags from the
 	 * samples within 1 mm */
 	{
@@ -783,8 +793,8 @@ int model_from_cloud(Model &m, const cl_cloud *cloud)
 	int rc = model_finish(m, 0.5);
 	if (rc < 0)
 		return rc;
-	/* area estimate: 1 mm^2 per thinned sample */
-	m.area = (double)(m.hm.size() / 3);
+	/* area estimate: 1 mm^2 per sample thinned to one a 1 mm cell */
+	m.area = (double)(thinned(m.pts, 1.0).size() / 3);
 	/* resting faces from normal bins (~6 degrees): a bin holding >= 3 % of the points whose points lie on
 	 * the support plane of their mean normal */
 	VoxHash bins;
