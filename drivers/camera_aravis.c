@@ -73,7 +73,7 @@ struct cam_aravis {
 	cl_frame_counter counter;
 	unsigned id_bits; /* 16 (GigE Vision 1.x block ids) or 64 (extended ids, USB3 Vision) */
 	guint64 resent_base; /* resent packets of earlier streams */
-	_Atomic uint64_t complete, incomplete, lost_frames, resent, timeouts, reopened;
+	_Atomic uint64_t complete, incomplete, lost_frames, resent, timeouts, reopened, restarts;
 };
 
 static int gerr(GError **e, int code, const struct cam_aravis *a, const char *what)
@@ -485,7 +485,10 @@ static int aravis_next(cl_camera *cam, cl_frame *out, int timeout_ms)
 			continue;
 		struct slot *sl = (struct slot *)arv_buffer_get_user_data(b);
 		int64_t gap = 0;
+		const uint64_t restarts = a->counter.restarts;
 		uint64_t id = cl_frame_counter_next(&a->counter, arv_buffer_get_frame_id(b), a->id_bits, 1, &gap);
+		if (a->counter.restarts != restarts)
+			atomic_fetch_add_explicit(&a->restarts, 1, memory_order_relaxed);
 		if (gap)
 			atomic_fetch_add_explicit(&a->lost_frames, (uint64_t)gap, memory_order_relaxed); /* -1 wraps: a decrement */
 		if (ARV_IS_GV_STREAM(a->stream)) {
@@ -612,6 +615,7 @@ static void aravis_stats(const cl_camera *cam, cl_camera_stats *out)
 	out->resent = atomic_load_explicit(&a->resent, memory_order_relaxed);
 	out->timeouts = atomic_load_explicit(&a->timeouts, memory_order_relaxed);
 	out->reopened = atomic_load_explicit(&a->reopened, memory_order_relaxed);
+	out->restarts = atomic_load_explicit(&a->restarts, memory_order_relaxed);
 }
 
 const struct cl_camera_ops cl_camera_aravis_ops = {

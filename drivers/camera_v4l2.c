@@ -90,7 +90,7 @@ struct cam_v4l2 {
 	atomic_int lost;
 	int eio_run;
 	cl_frame_counter counter;
-	_Atomic uint64_t complete, incomplete, lost_frames, timeouts, reopened;
+	_Atomic uint64_t complete, incomplete, lost_frames, timeouts, reopened, restarts;
 };
 
 static int xioctl(struct cam_v4l2 *v, unsigned long req, void *arg)
@@ -422,7 +422,10 @@ static int v4l2_next(cl_camera *cam, cl_frame *out, int timeout_ms)
 		}
 		v->bufs[b.index].queued = 0;
 		int64_t gap = 0;
+		const uint64_t restarts = v->counter.restarts;
 		uint64_t id = cl_frame_counter_next(&v->counter, b.sequence, 32, 0, &gap);
+		if (v->counter.restarts != restarts)
+			atomic_fetch_add_explicit(&v->restarts, 1, memory_order_relaxed);
 		if (gap)
 			atomic_fetch_add_explicit(&v->lost_frames, (uint64_t)gap, memory_order_relaxed);
 		if ((b.flags & V4L2_BUF_FLAG_ERROR) || b.bytesused < v->sizeimage) {
@@ -526,6 +529,7 @@ static void v4l2_stats(const cl_camera *cam, cl_camera_stats *out)
 	out->lost = atomic_load_explicit(&v->lost_frames, memory_order_relaxed);
 	out->timeouts = atomic_load_explicit(&v->timeouts, memory_order_relaxed);
 	out->reopened = atomic_load_explicit(&v->reopened, memory_order_relaxed);
+	out->restarts = atomic_load_explicit(&v->restarts, memory_order_relaxed);
 }
 
 const struct cl_camera_ops cl_camera_v4l2_ops = {

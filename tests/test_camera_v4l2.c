@@ -741,6 +741,7 @@ static void test_errors_in_stream(void **state)
 	assert_int_equal(st.complete, 3);
 	assert_int_equal(st.incomplete, 3); /* the EIO, the short one, the flagged one */
 	assert_int_equal(st.lost, 3);
+	assert_int_equal(st.restarts, 0);
 	assert_int_equal(fk.nq, 4); /* every dropped buffer went back to the driver */
 
 	/* holding every buffer is the caller's error, said as such */
@@ -759,6 +760,37 @@ static void test_errors_in_stream(void **state)
 	fk.auto_produce = 0;
 	fk.eio = 100;
 	assert_int_equal(cl_camera_next(cam, &f, 500), -CL_EIO);
+	cl_camera_close(cam);
+}
+
+/* The device's sequence starts over mid-stream (a reset): the next id, nothing lost, one restart counted (and a
+ * short step back is a late frame instead: test_frame_counter). */
+static void test_sequence_restart(void **state)
+{
+	(void)state;
+	cl_camera *cam = NULL;
+	assert_int_equal(open_cam(&cam, "width = 64; height = 48; buffers = 4;"), 0);
+	assert_int_equal(cl_camera_start(cam), 0);
+	cl_frame f;
+	fk.seq = 1000;
+	for (int i = 0; i < 2; i++) {
+		produce();
+		assert_int_equal(cl_camera_next(cam, &f, 200), 0);
+		assert_int_equal(f.frame_id, (uint64_t)(1000 + i));
+		cl_camera_release(cam, &f);
+	}
+	fk.seq = 0;
+	for (int i = 0; i < 2; i++) {
+		produce();
+		assert_int_equal(cl_camera_next(cam, &f, 200), 0);
+		assert_int_equal(f.frame_id, (uint64_t)(1002 + i)); /* the ids go on */
+		cl_camera_release(cam, &f);
+	}
+	cl_camera_stats st;
+	cl_camera_stats_get(cam, &st);
+	assert_int_equal(st.complete, 4);
+	assert_int_equal(st.lost, 0);
+	assert_int_equal(st.restarts, 1);
 	cl_camera_close(cam);
 }
 
@@ -852,6 +884,7 @@ int main(void)
 		cmocka_unit_test_setup_teardown(test_stream_grey, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_formats, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_errors_in_stream, setup, teardown),
+		cmocka_unit_test_setup_teardown(test_sequence_restart, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_unplugged_and_reopened, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_open_errors, setup, teardown),
 		cmocka_unit_test_setup_teardown(test_controls, setup, teardown),

@@ -80,6 +80,8 @@ typedef struct cl_camera_stats {
 	uint64_t resent;     /* packets recovered by a resend request (GigE Vision) */
 	uint64_t timeouts;   /* next() calls that timed out */
 	uint64_t reopened;   /* times start() reconnected a lost device */
+	uint64_t restarts;   /* frame ids that jumped back past CL_FRAME_LATE_MAX: the camera's counter restarted
+			      * mid-stream (a reset, a power dip), not late frames */
 } cl_camera_stats;
 
 /* A backend. Its private struct starts with `const struct cl_camera_ops *ops`; the pointer is also its type

@@ -468,12 +468,12 @@ static json_t *status_json(struct ctl *c)
 	cl_ctl_server_stats ss;
 	cl_ctl_server_get_stats(c->srv, &ss);
 	const struct cycle_times *t = &d->times;
-	json_t *camera = json_pack("{s:s, s:b, s:b, s:b, s:I, s:I, s:I, s:I, s:I, s:I}", "backend",
+	json_t *camera = json_pack("{s:s, s:b, s:b, s:b, s:I, s:I, s:I, s:I, s:I, s:I, s:I}", "backend",
 				   d->acq.cam ? cl_camera_backend(d->acq.cam) : "none", "ok", atomic_load(&d->acq.camera_ok),
 				   "streaming", atomic_load(&d->acq.streaming), "stopped_between_scans", d->acq.stop_between_scans,
 				   "frames", (json_int_t)cs.complete, "incomplete", (json_int_t)cs.incomplete, "lost",
 				   (json_int_t)cs.lost, "resent", (json_int_t)cs.resent, "timeouts", (json_int_t)cs.timeouts,
-				   "reopened", (json_int_t)cs.reopened);
+				   "reopened", (json_int_t)cs.reopened, "restarts", (json_int_t)cs.restarts);
 	json_t *acq = json_pack("{s:I, s:I, s:I, s:I, s:I, s:I, s:I, s:I, s:I, s:f, s:b, s:i}", "frames",
 				(json_int_t)atomic_load(&a->frames), "scanned", (json_int_t)atomic_load(&a->scanned), "pushed",
 				(json_int_t)atomic_load(&a->pushed), "no_pose", (json_int_t)atomic_load(&a->no_pose),

@@ -124,9 +124,9 @@ int cmd_camera(int argc, char **argv)
 	if (got)
 		printf("brightness: mean %.1f of 255, %u saturated samples (every 8th pixel)\n", mean_sum / (double)got,
 		       hist_sat);
-	printf("counters: complete %llu, incomplete %llu, lost %llu, resent packets %llu, timeouts %llu\n",
+	printf("counters: complete %llu, incomplete %llu, lost %llu, resent packets %llu, timeouts %llu, id restarts %llu\n",
 	       (unsigned long long)st.complete, (unsigned long long)st.incomplete, (unsigned long long)st.lost,
-	       (unsigned long long)st.resent, (unsigned long long)st.timeouts);
+	       (unsigned long long)st.resent, (unsigned long long)st.timeouts, (unsigned long long)st.restarts);
 	if (save && got == frames)
 		printf("last frame: %s\n", save);
 	status = got == frames && st.incomplete == 0 && st.lost == 0 ? EXIT_OK : EXIT_FAIL;
