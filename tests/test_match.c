@@ -695,7 +695,9 @@ static void standing_pin_yaw_left_free(void **state)
 			if (d->yaw_slack_deg <= 1 || truth_slack <= 1 || !d->ambiguous)
 				fail_msg("flat away: yaw slack %.1f deg (at the truth %.1f), ambiguous %d, error %.2f deg",
 					 d->yaw_slack_deg, truth_slack, d->ambiguous, ang / DEG);
-			assert_true(tr < 10 && ang / DEG < d->yaw_slack_deg * 2 + 0.5); /* found, within what it says */
+			/* found, and reported in the middle of its free range: within the slack of the truth */
+			if (!(tr < 10 && ang / DEG <= d->yaw_slack_deg))
+				fail_msg("flat away: error %.2f mm %.2f deg, yaw slack %.1f deg", tr, ang / DEG, d->yaw_slack_deg);
 		} else {
 			if (d->yaw_slack_deg > 0.4 || truth_slack > 0.4)
 				fail_msg("flat in view: yaw slack %.1f deg (at the truth %.1f)", d->yaw_slack_deg, truth_slack);

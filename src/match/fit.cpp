@@ -822,8 +822,10 @@ bool surface_offset(const Model &m, const Pose &Ti, const float p[3], float *d, 
 	return true;
 }
 
-double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T)
+double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T, Pose *centred)
 {
+	if (centred)
+		*centred = T;
 	const size_t n = pts.size() / 3;
 	const float on_part = 0.5f; /* mm: a point of the part (and the cap of a point's squared distance) */
 	const double limit = 12.8;  /* deg: the widest probe */
@@ -869,7 +871,7 @@ double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T)
 	const double cap2 = (double)on_part * on_part;
 	/* the turned pose's squared distances grown, after the shift in x, y that suits it best (a turn about the
 	 * wrong centre would show a shift the points refuse, not the turn) */
-	auto grown = [&](Pose X) {
+	auto grown = [&](Pose &X) {
 		double g = 0;
 		for (int it = 0; it < 3; it++) {
 			const Pose Xi = X.inverse();
@@ -904,18 +906,28 @@ double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T)
 		}
 		return g * weight;
 	};
+	auto turned = [&](double deg) {
+		Pose X = T;
+		Mat3 Rz = rot_z(deg * M_PI / 180);
+		X.R = Rz * T.R;
+		X.t = Rz * (T.t - c) + c;
+		return X;
+	};
 	double side[2] = { limit, limit };
 	for (int sgn = 0; sgn < 2; sgn++)
 		for (double deg = 0.1; deg <= limit; deg *= 2) {
-			Pose X = T;
-			Mat3 Rz = rot_z((sgn ? -deg : deg) * M_PI / 180);
-			X.R = Rz * T.R;
-			X.t = Rz * (T.t - c) + c;
+			Pose X = turned(sgn ? -deg : deg);
 			if (grown(X) > 9 * sigma2) {
 				side[sgn] = deg / 2 < 0.1 ? 0 : deg / 2;
 				break;
 			}
 		}
+	/* the middle of the free range, settled in x, y like each probe: where the fit ended inside a flat valley
+	 * is chance, its middle the least wrong (the free range's ends are known to a factor of 2) */
+	if (centred && side[0] != side[1]) {
+		*centred = turned(0.5 * (side[0] - side[1]));
+		grown(*centred);
+	}
 	return std::max(side[0], side[1]);
 }
 
@@ -1046,13 +1058,17 @@ void refine(const Matcher &mt, int mi, const Scene &s, const Pose &T0, int face,
 void set_fit(const Matcher &mt, const Scene &s, const Fine &f, cl_detection *d)
 {
 	const cl_match_params &p = mt.p;
-	Pose TP = nearest_equivalent(mt.models[d->model], s.T_P_Q * f.T, Mat3::Identity());
+	Pose centred;
+	d->yaw_slack_deg = yaw_slack(mt.models[d->model], f.pts, f.T, &centred);
+	/* a yaw the data leave free by more than the cell accepts: the fit is never picked, and the middle of its
+	 * free range is the better estimate for the log (within that range the points cannot tell) */
+	const bool free_yaw = d->yaw_slack_deg > p.max_yaw_slack_deg;
+	Pose TP = nearest_equivalent(mt.models[d->model], s.T_P_Q * (free_yaw ? centred : f.T), Mat3::Identity());
 	d->T_P_M = tf_from_pose(TP);
 	d->rms_mm = f.rms;
 	d->inlier_frac = f.frac;
 	d->n_inliers = f.inliers;
 	d->coverage = f.vc.coverage();
-	d->yaw_slack_deg = yaw_slack(mt.models[d->model], f.pts, f.T);
 	d->ambiguous = d->margin < p.ambiguity_margin || d->yaw_slack_deg > p.max_yaw_slack_deg;
 	double cf = std::min(1.0, d->coverage / 0.6) * d->inlier_frac * std::exp(-std::pow(d->rms_mm / (2 * p.max_rms_mm), 2)) *
 		    std::min(1.0, d->margin / (3 * std::max(1e-6, p.ambiguity_margin))) *

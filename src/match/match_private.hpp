@@ -286,7 +286,8 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
  * on a mesh; on a cloud model the closest-sample grid's (its lateral slack blurs the outline: the yaw slack comes
  * out wider, never narrower). False outside the model's grid. */
 bool surface_offset(const Model &m, const Pose &Ti, const float p[3], float *d, float n[3]);
-double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T);
+/* centred (optional): T turned to the middle of the free range (T itself when it is in the middle). */
+double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T, Pose *centred = nullptr);
 
 /* The resting face a pose came from (face >= 0), or nullptr for a free pose. */
 inline const RestFace *rest_of(const Model &m, int face)
