@@ -710,8 +710,8 @@ void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int i
 			dd.push_back(grid.nearest(&pts[3 * i], &d2, (int64_t)i) >= 0 ? std::sqrt(d2) : INFINITY);
 		}
 		std::nth_element(dd.begin(), dd.begin() + dd.size() / 2, dd.end());
-		const float med = dd.empty() ? 0.3f / 0.7f : dd[dd.size() / 2];
-		hinge = 0.7f * (std::isfinite(med) ? med : (float)(2 * dmax));
+		const float med = dd.empty() ? 0 : dd[dd.size() / 2];
+		hinge = dd.empty() ? 0.3f : 0.7f * (std::isfinite(med) ? med : (float)(2 * dmax));
 	}
 	Vec3 c = Vec3::Zero();
 	for (size_t i = 0; i < n; i++)

@@ -375,10 +375,13 @@ struct PointGrid {
 					size_t c = ((size_t)z * ny + y) * nx + x;
 					for (uint32_t k = start[c]; k < start[c + 1]; k++) {
 						uint32_t i = order[k];
+						if ((int64_t)i == skip)
+							continue;
 						const float *o = &pts[3 * (size_t)i];
 						float dx = o[0] - q[0], dy = o[1] - q[1], dz = o[2] - q[2];
 						float d = dx * dx + dy * dy + dz * dz;
-						if (d <= bd && (int64_t)i != skip && (best < 0 || d < bd || (int)i < best)) {
+						/* ties go to the lower index, whatever the cubes' order */
+						if (d < bd || (d == bd && (best < 0 || (int)i < best))) {
 							bd = d;
 							best = (int)i;
 						}

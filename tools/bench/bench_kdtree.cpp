@@ -326,12 +326,12 @@ double grid_icp(const IcpData &D, IcpResult &R, double *build_ms)
 	return ms_since(t0);
 }
 
-/* The grid against FLANN's answers (in fi/fd): the same distance where FLANN's is within the reach, none found
+/* The grid against FLANN's answers (fd): the same distance where FLANN's is within the reach, none found
  * where it is beyond the grid's cube side. */
 void compare_grid(const IcpData &D, const IcpResult &R, const clm::PointGrid &g, Check &c)
 {
 	const float side2 = g.h2, reach2 = GRID_REACH * GRID_REACH;
-	auto one = [&](const float *q, int fi, float fd, uint32_t gi, float gd, const char *what, size_t k) {
+	auto one = [&](const float *q, float fd, uint32_t gi, float gd, const char *what, size_t k) {
 		c.grid_compared++;
 		bool found = (int32_t)gi >= 0, ok;
 		if (fd <= reach2)
@@ -339,7 +339,6 @@ void compare_grid(const IcpData &D, const IcpResult &R, const clm::PointGrid &g,
 			     std::fabs(std::sqrt((double)gd) - true_dist(D.scene, q, gi)) <= 1e-5;
 		else
 			ok = !found ? fd > side2 : std::fabs(std::sqrt((double)gd) - std::sqrt((double)fd)) <= 1e-5;
-		(void)fi;
 		if (!ok) {
 			if (c.grid_mismatches < 5)
 				fprintf(stderr, "bench_kdtree: %s: query %zu: FLANN and the grid disagree\n", what, k);
@@ -347,11 +346,10 @@ void compare_grid(const IcpData &D, const IcpResult &R, const clm::PointGrid &g,
 		}
 	};
 	for (size_t i = 0; i < D.q2.size() / 3; i++)
-		one(&D.q2[3 * i], R.nn2.fi[2 * i + 1], R.nn2.fd[2 * i + 1], R.nn2.ni[2 * i + 1], R.nn2.nd[2 * i + 1],
-		    "icp 2-NN", i);
+		one(&D.q2[3 * i], R.nn2.fd[2 * i + 1], R.nn2.ni[2 * i + 1], R.nn2.nd[2 * i + 1], "icp 2-NN", i);
 	for (int r = 0; r < ICP_ROUNDS; r++)
 		for (size_t i = 0; i < D.rounds[r].size() / 3; i++)
-			one(&D.rounds[r][3 * i], R.nn1[r].fi[i], R.nn1[r].fd[i], R.nn1[r].ni[i], R.nn1[r].nd[i], "icp 1-NN", i);
+			one(&D.rounds[r][3 * i], R.nn1[r].fd[i], R.nn1[r].ni[i], R.nn1[r].nd[i], "icp 1-NN", i);
 }
 
 struct Times {
