@@ -561,6 +561,28 @@ static void split_by_occlusion(void **state)
 	assert_int_equal(r.n_detections, 1);
 	expect_pose(f->m, &r, f->i_bracket, &pt.T_P_M, 0.2, 0.2);
 	assert_int_equal(r.unknown_clusters, 0);
+	/* the larger piece's detection explains the other: it is not fitted again */
+	assert_int_equal(r.clusters_pieces, r.n_clusters - 1);
+	cl_match_result_finish(&r);
+}
+
+/* A box in the corner of the split bracket's L, 6 mm from its long leg: its cluster waits for the bracket's larger piece,
+ * whose detection does not explain it, so it is matched. */
+static void part_beside_a_split_part(void **state)
+{
+	fixture *f = *state;
+	rng_state = 6;
+	part pts[2] = { { &f->bracket, rest(0, 100, 100) }, { &f->box, rest(90, 150, 143) } };
+	scan_opts o = default_scan();
+	o.cut_x0 = 125;
+	o.cut_x1 = 131;
+	cl_match_result r;
+	run_scan(f, pts, 2, &o, &r);
+	assert_int_equal(r.n_detections, 2);
+	expect_pose(f->m, &r, f->i_bracket, &pts[0].T_P_M, 0.2, 0.2);
+	expect_pose(f->m, &r, f->i_box, &pts[1].T_P_M, 0.2, 0.2);
+	assert_int_equal(r.clusters_pieces, 1);
+	assert_int_equal(r.unknown_clusters, 0);
 	cl_match_result_finish(&r);
 }
 
@@ -586,7 +608,7 @@ static cl_match *shipped_matcher(void)
 }
 
 static void expect_one_from_scan(const char *ply, const char *model, const double truth_xyz_yaw[4], double tol_mm,
-				 double tol_deg)
+				 double tol_deg, int pieces)
 {
 	cl_match *m = shipped_matcher();
 	int mi = !strcmp(model, "plate") ? 0 : !strcmp(model, "bracket") ? 1 : 2;
@@ -602,18 +624,21 @@ static void expect_one_from_scan(const char *ply, const char *model, const doubl
 	truth.t[2] = truth_xyz_yaw[2];
 	expect_pose(m, &r, mi, &truth, tol_mm, tol_deg);
 	assert_int_equal(r.unknown_clusters, 0);
+	assert_int_equal(r.clusters_pieces, pieces);
 	cl_match_result_finish(&r);
 	cl_cloud_finish(&c);
 	cl_match_destroy(m);
 }
 
 /* A lying pin in two clusters. Each piece's fit is a pin; the shorter one's slid 5.3 mm along the axis, where
- * its surface lies on the other's: they are one part, and the stronger fit (the true one) is kept. */
+ * its surface lies on the other's: they are one part, and the stronger fit (the true one) is kept. The larger
+ * piece's fit is ambiguous (a rival pose scores as well), so the smaller piece is fitted too, not taken as
+ * explained. */
 static void pin_in_two_pieces_from_a_scan(void **state)
 {
 	(void)state;
 	const double truth[4] = { 270, 185, 8, 70 };
-	expect_one_from_scan("tests/data/scan_pin_in_two_pieces.ply", "pin", truth, 0.5, 2.0);
+	expect_one_from_scan("tests/data/scan_pin_in_two_pieces.ply", "pin", truth, 0.5, 2.0, 0);
 }
 
 /* An upright bracket whose inner wall the camera cannot see: its base, the wall's top and a sliver apart. The
@@ -623,7 +648,7 @@ static void upright_bracket_in_pieces_from_a_scan(void **state)
 {
 	(void)state;
 	const double truth[4] = { 215, 45, 0, -35 };
-	expect_one_from_scan("tests/data/scan_upright_bracket_in_pieces.ply", "bracket", truth, 0.5, 0.5);
+	expect_one_from_scan("tests/data/scan_upright_bracket_in_pieces.ply", "bracket", truth, 0.5, 0.5, 2);
 }
 
 /* A pin lying on its side with its flat straight up, as a real round pin settles (its centre of mass under its
@@ -1020,6 +1045,7 @@ int main(void)
 		cmocka_unit_test(pallet_with_noise_holes_outliers),
 		cmocka_unit_test(touching_parts),
 		cmocka_unit_test(split_by_occlusion),
+		cmocka_unit_test(part_beside_a_split_part),
 		cmocka_unit_test(pin_in_two_pieces_from_a_scan),
 		cmocka_unit_test(upright_bracket_in_pieces_from_a_scan),
 		cmocka_unit_test(lying_pin_rolls_to_its_flat),

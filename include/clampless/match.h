@@ -138,6 +138,7 @@ typedef struct cl_match_result {
 	int n_clusters;           /* clusters searched */
 	int unknown_clusters;     /* clusters (or leftovers of clusters) that no model explains */
 	int clusters_reused;      /* clusters matched while the scan was taken (cl_match_scan_finish), 0 otherwise */
+	int clusters_pieces;      /* clusters not matched: pieces of a part a larger cluster's detection explains */
 	size_t n_points_used;     /* points above the pallet and not outliers */
 	double time_ms;           /* wall time of cl_match_run */
 } cl_match_result;

@@ -10,8 +10,10 @@
 #include <atomic>
 #include <cerrno>
 #include <chrono>
+#include <condition_variable>
 #include <cstdlib>
 #include <cstring>
+#include <mutex>
 #include <new>
 #include <numeric>
 #include <system_error>
@@ -322,25 +324,132 @@ void cl_match_result_finish(cl_match_result *r)
 	memset(r, 0, sizeof *r);
 }
 
-/* Match the clusters `todo` of s into res[ci], on `threads` workers; stops taking clusters once *cancel. */
+/* A part split by occlusion lies in two clusters (an upright bracket's base and the top of its wall, cut
+ * apart by the inner wall no camera above sees), and each piece alone leads to the whole part: two full fits of
+ * one part, of which the merge keeps one. So a cluster close to a larger one waits for it, and is not matched
+ * when the larger one's clear detections already explain all of it but a remainder too small to be a part
+ * (fewer voxels than min_cluster_voxels, where match_cluster stops too). An ambiguous detection explains
+ * nothing here: the piece's own fit may be the clear one. The decision depends only on the larger cluster's
+ * result, never on timing: the answer is the same on any thread count.
+ * deps[k]: the clusters todo[k] waits for (larger ones in todo, or ones already done). */
+static std::vector<std::vector<int>> piece_deps(const Scene &s, const std::vector<int> &todo,
+						const std::vector<ClusterResult> &res)
+{
+	const size_t nc = s.clusters.size();
+	std::vector<double> box(4 * nc);
+	for (size_t ci = 0; ci < nc; ci++) {
+		double *b = &box[4 * ci];
+		b[0] = b[1] = 1e300;
+		b[2] = b[3] = -1e300;
+		for (int32_t v : s.clusters[ci]) {
+			const float *p = &s.vc[3 * (size_t)v];
+			b[0] = std::min(b[0], (double)p[0]);
+			b[1] = std::min(b[1], (double)p[1]);
+			b[2] = std::max(b[2], (double)p[0]);
+			b[3] = std::max(b[3], (double)p[1]);
+		}
+	}
+	/* pieces lie close: a wall's top above its base (on the 24 benchmark pallets their boxes in x, y overlap), or
+	 * two ends of a part with the shadow of another between them (a 25 mm wall seen 25 degrees off vertical
+	 * hides 12 mm). A wider reach would make most clusters wait for the plates beside them. */
+	const double reach = 12.0;
+	std::vector<char> in_todo(nc, 0);
+	for (int ci : todo)
+		in_todo[ci] = 1;
+	std::vector<std::vector<int>> deps(todo.size());
+	for (size_t k = 0; k < todo.size(); k++) {
+		const int j = todo[k];
+		const double *bj = &box[4 * (size_t)j];
+		/* clusters are sorted largest first: the larger ones come before j */
+		for (int i = 0; i < j; i++) {
+			if (!in_todo[i] && !res[i].done)
+				continue; /* not matched in this call: nothing to wait for */
+			const double *bi = &box[4 * (size_t)i];
+			if (bj[0] <= bi[2] + reach && bi[0] <= bj[2] + reach && bj[1] <= bi[3] + reach && bi[1] <= bj[3] + reach)
+				deps[k].push_back(i);
+		}
+	}
+	return deps;
+}
+
+/* Are all but fewer than min_cluster_voxels of cluster ci explained by the clear detections of its deps? */
+static bool explained_by(const Matcher &mt, const Scene &s, int ci, const std::vector<int> &deps,
+			 const std::vector<ClusterResult> &res)
+{
+	const Pose T_Q_P = s.T_P_Q.inverse();
+	std::vector<std::pair<const Model *, Pose>> by; /* model, T_M_Q */
+	for (int i : deps)
+		for (const cl_detection &d : res[i].dets)
+			if (!d.ambiguous)
+				by.push_back({ &mt.models[d.model], (T_Q_P * pose_from_tf(d.T_P_M)).inverse() });
+	if (by.empty())
+		return false;
+	const std::vector<int32_t> &vox = s.clusters[ci];
+	size_t left = 0;
+	for (int32_t v : vox) {
+		bool e = false;
+		for (size_t b = 0; b < by.size() && !e; b++)
+			e = explains_voxel(*by[b].first, s, by[b].second, v);
+		if (!e && ++left >= (size_t)mt.p.min_cluster_voxels)
+			return false;
+	}
+	return true;
+}
+
+/* Match the clusters `todo` of s into res[ci], on `threads` workers, each taking the first cluster whose deps
+ * are done; stops taking clusters once *cancel. */
 static void match_clusters(const Matcher &mt, const Scene &s, const std::vector<int> &todo,
 			   std::vector<ClusterResult> &res, int threads, const std::atomic<bool> *cancel)
 {
-	int nt_todo = (int)todo.size();
-	std::atomic<int> next(0);
+	const int nt_todo = (int)todo.size();
+	const std::vector<std::vector<int>> deps = piece_deps(s, todo, res);
+	std::vector<char> taken(nt_todo, 0), finished(s.clusters.size(), 0);
+	for (size_t ci = 0; ci < s.clusters.size(); ci++)
+		finished[ci] = res[ci].done;
+	int n_taken = 0, first_free = 0;
+	std::mutex mu;
+	std::condition_variable cv;
 	auto worker = [&]() {
+		std::unique_lock<std::mutex> lk(mu);
 		for (;;) {
-			if (cancel && cancel->load())
+			if ((cancel && cancel->load()) || n_taken == nt_todo)
 				break;
-			int k = next.fetch_add(1);
-			if (k >= nt_todo)
-				break;
+			int k = -1;
+			for (int q = first_free; q < nt_todo && k < 0; q++) {
+				if (taken[q])
+					continue;
+				bool ready = true;
+				for (int i : deps[q])
+					ready = ready && finished[i];
+				if (ready)
+					k = q;
+			}
+			if (k < 0) {
+				cv.wait(lk); /* a cluster being matched is what the rest wait for: it will notify */
+				continue;
+			}
+			taken[k] = 1;
+			n_taken++;
+			while (first_free < nt_todo && taken[first_free])
+				first_free++;
+			lk.unlock();
+			const int ci = todo[k];
 			auto t0 = std::chrono::steady_clock::now();
-			match_cluster(mt, s, todo[k], &res[todo[k]]);
-			res[todo[k]].done = true;
-			cl_debug("match: cluster %d (%zu voxels): %zu detections in %.1f ms", todo[k], s.clusters[todo[k]].size(),
-				 res[todo[k]].dets.size(),
-				 std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+			const bool skip = !deps[k].empty() && explained_by(mt, s, ci, deps[k], res);
+			if (!skip)
+				match_cluster(mt, s, ci, &res[ci]);
+			res[ci].piece = skip;
+			res[ci].done = true;
+			const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+			if (skip)
+				cl_debug("match: cluster %d (%zu voxels): a piece of a part found in a larger cluster (%.1f ms)",
+					 ci, s.clusters[ci].size(), ms);
+			else
+				cl_debug("match: cluster %d (%zu voxels): %zu detections in %.1f ms", ci, s.clusters[ci].size(),
+					 res[ci].dets.size(), ms);
+			lk.lock();
+			finished[ci] = 1;
+			cv.notify_all();
 		}
 	};
 	int nt = std::max(1, std::min(threads, nt_todo));
@@ -493,6 +602,8 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 	}
 	out->n_clusters = nc;
 	out->unknown_clusters = unknown;
+	for (const ClusterResult &r : res)
+		out->clusters_pieces += r.piece;
 	out->n_points_used = s.raw.size() / 3;
 	return 0;
 }

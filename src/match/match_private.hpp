@@ -393,7 +393,8 @@ struct PointGrid {
 };
 
 struct ClusterResult {
-	bool done = false; /* match_cluster ran on it */
+	bool done = false;  /* match_cluster ran on it, or it is a piece */
+	bool piece = false; /* not matched: a piece of a part a larger cluster's detection explains */
 	std::vector<cl_detection> dets;
 	std::vector<double> scores;                  /* of each detection, for merging */
 	std::vector<std::vector<int32_t>> leftovers; /* unexplained components (voxel ids) */
