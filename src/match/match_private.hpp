@@ -112,6 +112,8 @@ struct Model {
 	std::vector<uint8_t> flat;   /* 1: all 8 neighbours on this sample's plane (a large flat facet) */
 	std::vector<uint32_t> stri;  /* mesh models: the triangle each sample lies on */
 	std::vector<float> tris;     /* mesh models: 9 floats a triangle (M), for exact closest points */
+	std::vector<float> tnrm;     /* each triangle's face normal (b - a) x (c - a), unnormalised, and its length */
+	std::vector<float> tplane;   /* each triangle's plane: unit normal and offset, so n . q - d bounds q's distance */
 	double lat_mm = 0;           /* lateral slack of a grid lookup (half a cell diagonal + sample spacing) */
 	std::vector<RestFace> faces;
 	Vec3 centroid = Vec3::Zero(); /* of the samples */

@@ -172,6 +172,30 @@ static inline void closest_tri(const float *a, const float *b, const float *c, c
 	*inside = true;
 }
 
+/* The face normals and planes of m.tris. The normal is computed as closest_on_mesh did it in place, so the
+ * answers stay the same to the last bit. */
+static void face_planes(Model &m)
+{
+	const size_t nt = m.tris.size() / 9;
+	m.tnrm.resize(4 * nt);
+	m.tplane.resize(4 * nt);
+	for (size_t t = 0; t < nt; t++) {
+		const float *T = &m.tris[9 * t];
+		float fn[3] = { (T[4] - T[1]) * (T[8] - T[2]) - (T[5] - T[2]) * (T[7] - T[1]),
+				(T[5] - T[2]) * (T[6] - T[0]) - (T[3] - T[0]) * (T[8] - T[2]),
+				(T[3] - T[0]) * (T[7] - T[1]) - (T[4] - T[1]) * (T[6] - T[0]) };
+		float fl = std::sqrt(fn[0] * fn[0] + fn[1] * fn[1] + fn[2] * fn[2]);
+		float *o = &m.tnrm[4 * t], *pl = &m.tplane[4 * t];
+		memcpy(o, fn, sizeof fn);
+		o[3] = fl;
+		double u[3] = { fn[0] / (fl > 0 ? (double)fl : 1.0), fn[1] / (fl > 0 ? (double)fl : 1.0),
+				fn[2] / (fl > 0 ? (double)fl : 1.0) };
+		for (int i = 0; i < 3; i++)
+			pl[i] = (float)u[i];
+		pl[3] = (float)(u[0] * T[0] + u[1] * T[1] + u[2] * T[2]);
+	}
+}
+
 bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], float *d, int32_t *hint)
 {
 	if (m.stri.empty())
@@ -219,6 +243,13 @@ bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], f
 	bool bin = false;
 	uint32_t bt = cand[0];
 	for (int j = 0; j < nc; j++) {
+		/* q's distance to the triangle's plane bounds its distance to the triangle: a triangle whose plane is
+		 * farther than the best so far cannot be closer. The 0.1 um margin is 25 times the rounding of either
+		 * distance at the models' sizes, so the answer is the one testing every triangle gives. */
+		const float *pl = &m.tplane[4 * (size_t)cand[j]];
+		const float gap = std::fabs(pl[0] * q[0] + pl[1] * q[1] + pl[2] * q[2] - pl[3]) - 1e-4f;
+		if (gap > 0 && gap * gap > best)
+			continue;
 		const float *T = &m.tris[9 * (size_t)cand[j]];
 		float o[3];
 		bool in;
@@ -232,11 +263,7 @@ bool closest_on_mesh(const Model &m, const float q[3], float c[3], float n[3], f
 		}
 	}
 	float e[3] = { q[0] - c[0], q[1] - c[1], q[2] - c[2] }, l = std::sqrt(best);
-	const float *T = &m.tris[9 * (size_t)bt];
-	float fn[3] = { (T[4] - T[1]) * (T[8] - T[2]) - (T[5] - T[2]) * (T[7] - T[1]),
-			(T[5] - T[2]) * (T[6] - T[0]) - (T[3] - T[0]) * (T[8] - T[2]),
-			(T[3] - T[0]) * (T[7] - T[1]) - (T[4] - T[1]) * (T[6] - T[0]) };
-	float fl = std::sqrt(fn[0] * fn[0] + fn[1] * fn[1] + fn[2] * fn[2]);
+	const float *fn = &m.tnrm[4 * (size_t)bt], fl = fn[3];
 	if (bin || l < 1e-5f) {
 		for (int i = 0; i < 3; i++)
 			n[i] = fn[i] / (fl > 0 ? fl : 1);
@@ -660,6 +687,7 @@ int model_from_mesh(Model &m, const cl_mesh *mesh)
 			for (int d = 0; d < 3; d++)
 				m.tris.push_back(mesh->vertices[3 * tr[k] + d]);
 	}
+	face_planes(m);
 	double com[3];
 	cl_mesh_centroid(mesh, com);
 	m.com = Vec3(com[0], com[1], com[2]);
