@@ -69,7 +69,7 @@ static int gauss_newton_step(const double H[21], const double g[6], const RestFa
 }
 
 int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
-	const RestFace *rest, double alpha, bool roll)
+	const RestFace *rest, double alpha, bool roll, double *held)
 {
 	int used = 0;
 	if (step < 1)
@@ -169,6 +169,12 @@ int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int it
 				}
 			}
 			used++;
+		}
+		if (held) {
+			/* H packs the upper triangle row by row over (omega, v): (3,3), (3,4), (4,4) are v's x, y block */
+			const double a = H[15], b = H[16], d = H[18], tr = a + d;
+			const double disc = std::sqrt(std::max(0.0, tr * tr / 4 - (a * d - b * b)));
+			*held = tr > 0 ? (tr / 2 - disc) / (tr / 2 + disc) : 0;
 		}
 		if (used < 6)
 			break;
@@ -675,138 +681,12 @@ struct Fine {
 	Pose T;
 	std::vector<float> pts;
 	double rms = 0, frac = 0, soft = 0;
+	double held = 1; /* how well the points hold the part in x, y (icp's held) */
 	int inliers = 0;
 	ViewCheck vc;
 };
 
 } // namespace
-
-/* The final ICP, both ways. Scene to model: exact closest points on the mesh (point-to-plane, the distance
- * gradient beyond edges). Model to scene: the model's sharp-edge samples on faces turned up (what a camera above
- * sees of its outline) to their nearest scene point (FLANN kd-tree on the scene points), point-to-point. Seen
- * only from above, a face's points leave the part free to slide until a point falls off its outline; the
- * outline's pull towards the points centres it. */
-void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, const RestFace *rest)
-{
-	size_t n = pts.size() / 3;
-	if (n < 10)
-		return;
-	/* outline samples match scene points within 2 dmax (see below) */
-	PointGrid grid;
-	grid.build(pts.data(), n, (float)(2 * dmax));
-	std::vector<size_t> es;
-	for (size_t i = 0; i < m.edge.size(); i++)
-		if (m.edge[i])
-			es.push_back(i);
-	size_t estep = std::max<size_t>(1, es.size() / 3000);
-	/* the scan's spacing (median distance to the nearest other point) sets the outline's hinge; a scan sparser
-	 * than the search reach (a point's nearest farther than 2 dmax) hinges at 0.7 of that reach */
-	float hinge;
-	{
-		const size_t ns = std::min<size_t>(n, 200), st = std::max<size_t>(1, n / ns);
-		std::vector<float> dd;
-		for (size_t i = 0; i < n && dd.size() < ns; i += st) {
-			float d2;
-			dd.push_back(grid.nearest(&pts[3 * i], &d2, (int64_t)i) >= 0 ? std::sqrt(d2) : INFINITY);
-		}
-		std::nth_element(dd.begin(), dd.begin() + dd.size() / 2, dd.end());
-		const float med = dd.empty() ? 0 : dd[dd.size() / 2];
-		hinge = dd.empty() ? 0.3f : 0.7f * (std::isfinite(med) ? med : (float)(2 * dmax));
-	}
-	Vec3 c = Vec3::Zero();
-	for (size_t i = 0; i < n; i++)
-		c += Vec3(pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]);
-	c /= (double)n;
-	const float dmf = (float)dmax, inv2 = (float)(1 / (dmax * dmax));
-	std::vector<float> qbuf;
-	std::vector<size_t> qidx;
-	std::vector<int> nn;
-	std::vector<float> nd;
-	std::vector<int32_t> hints(n, -1);
-	for (int it = 0; it < iters; it++) {
-		Pose Ti = T.inverse();
-		double H[21] = { 0 }, g[6] = { 0 };
-		int used = 0;
-		auto acc = [&](const float *J, float w, float r) {
-			int k = 0;
-			for (int a = 0; a < 6; a++) {
-				float wa = w * J[a];
-				for (int b = a; b < 6; b++)
-					H[k++] += wa * J[b];
-				g[a] += wa * r;
-			}
-		};
-		for (size_t i = 0; i < n; i++) {
-			const float *p = &pts[3 * i];
-			Vec3 q = Ti * Vec3(p[0], p[1], p[2]);
-			float qq[3] = { (float)q[0], (float)q[1], (float)q[2] }, cp[3], nm[3], d;
-			if (m.stri.empty()) {
-				Corr cr;
-				if (!corr(m, qq[0], qq[1], qq[2], &cr))
-					continue;
-				d = cr.dpl;
-				memcpy(nm, cr.n, sizeof nm);
-			} else if (!closest_on_mesh(m, qq, cp, nm, &d, &hints[i])) {
-				continue;
-			}
-			if (std::fabs(d) > dmf)
-				continue;
-			float u = 1 - d * d * inv2, w = u * u;
-			Vec3 nq = T.R * Vec3(nm[0], nm[1], nm[2]);
-			float nx = (float)nq[0], ny = (float)nq[1], nz = (float)nq[2];
-			float px = (float)(p[0] - c[0]), py = (float)(p[1] - c[1]), pz = (float)(p[2] - c[2]);
-			float J[6] = { py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx, nx, ny, nz };
-			acc(J, w, d);
-			used++;
-		}
-		/* model edge samples facing up, into Q */
-		qbuf.clear();
-		qidx.clear();
-		for (size_t k = 0; k < es.size(); k += estep) {
-			size_t i = es[k];
-			Vec3 nv = T.R * Vec3(m.nrm[3 * i], m.nrm[3 * i + 1], m.nrm[3 * i + 2]);
-			if (nv[2] < 0.7)
-				continue;
-			Vec3 pq = T * Vec3(m.pts[3 * i], m.pts[3 * i + 1], m.pts[3 * i + 2]);
-			qbuf.insert(qbuf.end(), { (float)pq[0], (float)pq[1], (float)pq[2] });
-			qidx.push_back(i);
-		}
-		size_t nq = qidx.size();
-		if (nq) {
-			nn.assign(nq, -1);
-			nd.assign(nq, 0);
-			for (size_t k = 0; k < nq; k++)
-				nn[k] = grid.nearest(&qbuf[3 * k], &nd[k]);
-			/* weight the outline like the scene points it stands for */
-			float wo = (float)std::max(1.0, 0.5 * (double)used / std::max<size_t>(1, nq));
-			for (size_t k = 0; k < nq; k++) {
-				if (nn[k] < 0 || nd[k] > dmf * dmf * 4)
-					continue;
-				const float *sp_ = &pts[3 * (size_t)nn[k]], *pm = &qbuf[3 * k];
-				float e[2] = { sp_[0] - pm[0], sp_[1] - pm[1] }, le = std::sqrt(e[0] * e[0] + e[1] * e[1]);
-				/* a hinge: an outline sample within `hinge` of a scene point is supported (the scan's own
-				 * spacing leaves that gap); beyond it, it is pulled in by the excess. Supported samples add
-				 * nothing, so they cannot hold the pose where it is. */
-				if (le <= hinge)
-					continue;
-				float r = le - hinge, ux = e[0] / le, uy = e[1] / le;
-				float px = (float)(pm[0] - c[0]), py = (float)(pm[1] - c[1]), pz = (float)(pm[2] - c[2]);
-				/* the model point moves by omega x a + v: e' = e - omega x a - v, so along u: r - J x */
-				const float J0[6] = { 0, pz, -py, 1, 0, 0 }, J1[6] = { -pz, 0, px, 0, 1, 0 };
-				float J[6];
-				for (int a2 = 0; a2 < 6; a2++)
-					J[a2] = ux * J0[a2] + uy * J1[a2];
-				float u = 1 - r * r * inv2 / 4;
-				acc(J, wo * u * u, r);
-			}
-		}
-		if (used < 6)
-			break;
-		if (gauss_newton_step(H, g, rest, false, c, T) != 0)
-			break;
-	}
-	T.R = orthonormalize(T.R);
-}
 
 bool surface_offset(const Model &m, const Pose &Ti, const float p[3], float *d, float n[3])
 {
@@ -964,22 +844,21 @@ void drop_owned(const Matcher &mt, const Found &found, std::vector<float> &pts)
 }
 
 /* The fine stage from a pose near the truth: exact closest points on the mesh (the grid's lateral slack blurs
- * the outline by a millimetre), then both ways on the points near the result, then the fit's statistics. */
+ * the outline by a millimetre), six steps, then the fit's statistics on the points near the result. Six: the
+ * steps still move the pose by 0.02 mm at the fourth, and both benchmarks' errors fall up to the sixth (the
+ * rendered scans' translation median 0.036 mm after 4, 0.030 after 5, 0.029 after 6); from the seventh on, a
+ * standing pin whose flat the camera does not see turns on along its free yaw, past 10 degrees on one pallet. */
 void polish(const Matcher &mt, int mi, const Scene &s, int face, const Found &found, Fine &f)
 {
 	const Model &m = mt.models[mi];
 	const cl_match_params &p = mt.p;
 	size_t n = f.pts.size() / 3;
 	const RestFace *rest = rest_of(m, face);
-	icp(m, f.pts.data(), n, 1, f.T, 4, 1.0, std::max(0.3, p.inlier_mm), rest, 0, true);
+	icp(m, f.pts.data(), n, 1, f.T, 6, 1.0, std::max(0.3, p.inlier_mm), rest, 0, true, &f.held);
 	/* the points near the refined pose, once more */
 	f.pts = near_points(m, s, f.T, (size_t)p.refine_max_points);
 	drop_owned(mt, found, f.pts);
 	n = f.pts.size() / 3;
-	/* three steps: the later ones keep moving the same way, 0.01-0.02 mm a step, and both benchmarks' errors grow
-	 * with them (bench_match translation median 0.046 mm after 3, 0.050 after 5; the rendered scans 0.063 and
-	 * 0.068): a bias of the outline term that is not understood yet, and two steps of time */
-	icp_both_ways(m, f.pts, f.T, 3, std::max(0.3, p.inlier_mm), rest);
 	Pose Ti = f.T.inverse();
 	double ss = 0;
 	int in = 0;
@@ -1349,6 +1228,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 		set_fit(mt, s, best, &d);
 		out->dets.push_back(d);
 		out->scores.push_back(s1);
+		out->held.push_back(best.held);
 		found.push_back({ cands[chosen].model, best.T });
 		found_face.push_back(cands[chosen].face);
 		if (n_expl == 0)
@@ -1375,6 +1255,7 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 			if (f.rms <= p.max_rms_mm && f.inliers >= 50) {
 				found[i].second = f.T;
 				set_fit(mt, s, f, &out->dets[first + i]);
+				out->held[first + i] = f.held;
 			}
 		}
 	}

@@ -328,8 +328,8 @@ void cl_match_result_finish(cl_match_result *r)
  * apart by the inner wall no camera above sees), and each piece alone leads to the whole part: two full fits of
  * one part, of which the merge keeps one. So a cluster close to a larger one waits for it, and is not matched
  * when the larger one's clear detections already explain all of it but a remainder too small to be a part
- * (fewer voxels than min_cluster_voxels, where match_cluster stops too). An ambiguous detection explains
- * nothing here: the piece's own fit may be the clear one. The decision depends only on the larger cluster's
+ * (fewer voxels than min_cluster_voxels, where match_cluster stops too). An ambiguous detection, or one
+ * its points let slide, explains nothing here: the piece's own fit may be the right one. The decision depends only on the larger cluster's
  * result, never on timing: the answer is the same on any thread count.
  * deps[k]: the clusters todo[k] waits for (larger ones in todo, or ones already done). */
 static std::vector<std::vector<int>> piece_deps(const Scene &s, const std::vector<int> &todo,
@@ -379,9 +379,14 @@ static bool explained_by(const Matcher &mt, const Scene &s, int ci, const std::v
 	const Pose T_Q_P = s.T_P_Q.inverse();
 	std::vector<std::pair<const Model *, Pose>> by; /* model, T_M_Q */
 	for (int i : deps)
-		for (const cl_detection &d : res[i].dets)
-			if (!d.ambiguous)
+		for (size_t k = 0; k < res[i].dets.size(); k++) {
+			const cl_detection &d = res[i].dets[k];
+			/* a fit free to slide one way (a lying pin with an end hidden: its points hold it along the axis
+			 * at 0.01 of across it, or less) explains the other piece wherever it slid to: the piece's own fit
+			 * and the merge decide */
+			if (!d.ambiguous && res[i].held[k] >= 0.05)
 				by.push_back({ &mt.models[d.model], (T_Q_P * pose_from_tf(d.T_P_M)).inverse() });
+		}
 	if (by.empty())
 		return false;
 	const std::vector<int32_t> &vox = s.clusters[ci];

@@ -272,23 +272,21 @@ inline bool explains_voxel(const Model &m, const Scene &s, const Pose &Ti, int32
  * rest: a part resting on that face moves by yaw about z and x, y only (roll: and rolls about a line contact,
  * RestFace::roll_M); nullptr: all six degrees of freedom. alpha >= 0: exact nearest samples
  * (nearest_sample; else the grid's), and alpha > 0 adds point-to-point error of that weight at sharp edges. Returns the number of
- * correspondences of the last iteration. */
+ * correspondences of the last iteration. held (optional): how well the last iteration's points hold the part in
+ * x, y: the smaller over the larger eigenvalue of their normal equations' x, y block (0: free to slide one way,
+ * as a lying pin whose ends are hidden; 1: held alike every way). */
 int icp(const Model &m, const float *pts, size_t n, size_t step, Pose &T, int iters, double dmax0, double dmax1,
-	const RestFace *rest, double alpha, bool roll = false);
+	const RestFace *rest, double alpha, bool roll = false, double *held = nullptr);
 
-/* The final ICP, both ways (fit.cpp); a part from a resting face stays on it (a line contact does not roll here:
- * the outline term biased a free roll). */
-void icp_both_ways(const Model &m, const std::vector<float> &pts, Pose &T, int iters, double dmax, const RestFace *rest);
-
-/* How far a fit (T_Q_M on points in Q) turns about the vertical, each way, before its points near the outline fit it
- * clearly worse, each turned pose shifted in x, y to suit them best: the yaw the data leave free (deg; probes
- * 0.1 .. 12.8 doubling, 0 when the first is told apart; 0 for a part round about a vertical axis). At most 256
- * points, evenly: a few milliseconds a part. */
 /* A point p's signed distance to the model's surface at the pose whose inverse is Ti, and its direction (M): exact
  * on a mesh; on a cloud model the closest-sample grid's (its lateral slack blurs the outline: the yaw slack comes
  * out wider, never narrower). False outside the model's grid. */
 bool surface_offset(const Model &m, const Pose &Ti, const float p[3], float *d, float n[3]);
-/* centred (optional): T turned to the middle of the free range (T itself when it is in the middle). */
+/* How far a fit (T_Q_M on points in Q) turns about the vertical, each way, before its points near the outline fit it
+ * clearly worse, each turned pose shifted in x, y to suit them best: the yaw the data leave free (deg; probes
+ * 0.1 .. 12.8 doubling, 0 when the first is told apart; 0 for a part round about a vertical axis). At most 256
+ * points, evenly: a few milliseconds a part.
+ * centred (optional): T turned to the middle of the free range (T itself when it is in the middle). */
 double yaw_slack(const Model &m, const std::vector<float> &pts, const Pose &T, Pose *centred = nullptr);
 
 /* The resting face a pose came from (face >= 0), or nullptr for a free pose. */
@@ -312,93 +310,12 @@ struct ViewCheck {
 };
 void view_check(const Model &m, const Scene &s, const Pose &T, ViewCheck *out);
 
-/* The scan points near a fit, bucketed in cubes of side h: the nearest point within h of a query is in the 27
- * cubes around it. The both-ways ICP asks only for points that near (farther ones it ignores), and at a few
- * thousand points a counting sort into cubes is built in a tenth of the time of a kd-tree and answers faster. */
-struct PointGrid {
-	const float *pts = nullptr;
-	float ox = 0, oy = 0, oz = 0, inv = 1, h2 = 1;
-	int nx = 0, ny = 0, nz = 0;
-	std::vector<uint32_t> start; /* cube c's points: order[start[c] .. start[c + 1]) */
-	std::vector<uint32_t> order;
-	void build(const float *p, size_t n, float h)
-	{
-		pts = p;
-		float lo[3] = { 1e30f, 1e30f, 1e30f }, hi[3] = { -1e30f, -1e30f, -1e30f };
-		for (size_t i = 0; i < n; i++)
-			for (int d = 0; d < 3; d++) {
-				lo[d] = std::min(lo[d], p[3 * i + d]);
-				hi[d] = std::max(hi[d], p[3 * i + d]);
-			}
-		/* cubes at least h wide, and no more of them than a few per point (a stray point far off) */
-		auto cubes = [&](float side) {
-			return (double)((hi[0] - lo[0]) / side + 1) * ((hi[1] - lo[1]) / side + 1) * ((hi[2] - lo[2]) / side + 1);
-		};
-		while (cubes(h) > 8.0 * (double)n + 64)
-			h *= 1.5f;
-		inv = 1 / h;
-		h2 = h * h;
-		ox = lo[0];
-		oy = lo[1];
-		oz = lo[2];
-		nx = (int)((hi[0] - lo[0]) * inv) + 1;
-		ny = (int)((hi[1] - lo[1]) * inv) + 1;
-		nz = (int)((hi[2] - lo[2]) * inv) + 1;
-		start.assign((size_t)nx * ny * nz + 1, 0);
-		order.resize(n);
-		std::vector<uint32_t> cell(n);
-		for (size_t i = 0; i < n; i++) {
-			cell[i] = (uint32_t)cube(&p[3 * i]);
-			start[cell[i] + 1]++;
-		}
-		for (size_t c = 1; c < start.size(); c++)
-			start[c] += start[c - 1];
-		std::vector<uint32_t> fill(start.begin(), start.end() - 1);
-		for (size_t i = 0; i < n; i++)
-			order[fill[cell[i]]++] = (uint32_t)i;
-	}
-	size_t cube(const float *q) const
-	{
-		int ix = (int)((q[0] - ox) * inv), iy = (int)((q[1] - oy) * inv), iz = (int)((q[2] - oz) * inv);
-		return ((size_t)iz * ny + iy) * nx + ix;
-	}
-	/* The nearest point to q other than `skip` within the cube side (its squared distance in *d2), or -1. */
-	int nearest(const float *q, float *d2, int64_t skip = -1) const
-	{
-		float fx = (q[0] - ox) * inv, fy = (q[1] - oy) * inv, fz = (q[2] - oz) * inv;
-		int best = -1;
-		float bd = h2;
-		if (!(fx > -1 && fy > -1 && fz > -1 && fx < nx + 1 && fy < ny + 1 && fz < nz + 1))
-			return -1;
-		int ix = (int)std::floor(fx), iy = (int)std::floor(fy), iz = (int)std::floor(fz);
-		for (int z = std::max(0, iz - 1); z <= std::min(nz - 1, iz + 1); z++)
-			for (int y = std::max(0, iy - 1); y <= std::min(ny - 1, iy + 1); y++)
-				for (int x = std::max(0, ix - 1); x <= std::min(nx - 1, ix + 1); x++) {
-					size_t c = ((size_t)z * ny + y) * nx + x;
-					for (uint32_t k = start[c]; k < start[c + 1]; k++) {
-						uint32_t i = order[k];
-						if ((int64_t)i == skip)
-							continue;
-						const float *o = &pts[3 * (size_t)i];
-						float dx = o[0] - q[0], dy = o[1] - q[1], dz = o[2] - q[2];
-						float d = dx * dx + dy * dy + dz * dz;
-						/* ties go to the lower index, whatever the cubes' order */
-						if (d < bd || (d == bd && (best < 0 || (int)i < best))) {
-							bd = d;
-							best = (int)i;
-						}
-					}
-				}
-		*d2 = bd;
-		return best;
-	}
-};
-
 struct ClusterResult {
 	bool done = false;  /* match_cluster ran on it, or it is a piece */
 	bool piece = false; /* not matched: a piece of a part a larger cluster's detection explains */
 	std::vector<cl_detection> dets;
 	std::vector<double> scores;                  /* of each detection, for merging */
+	std::vector<double> held;                    /* of each detection: how well its points hold it in x, y */
 	std::vector<std::vector<int32_t>> leftovers; /* unexplained components (voxel ids) */
 };
 
