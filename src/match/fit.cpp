@@ -458,25 +458,22 @@ static bool vote_offset(const RestFace &f, const std::vector<Vec3> &pr, double *
 		return false;
 	std::vector<uint16_t> acc((size_t)aw * ah, 0);
 	const double ic = 1.0 / c;
-	const float *cxs = f.cxs.data(), *cys = f.cys.data();
+	const int32_t *cix = f.cix.data(), *ciy = f.ciy.data();
+	uint16_t *a = acc.data();
 	for (const Vec3 &p : pr) {
-		/* only the map cells of this point's height (the cells are sorted by height); in cell units, the
-		 * accumulator's origin subtracted once: the inner loop is a subtraction and a truncation an axis */
+		/* only the map cells of this point's height (the cells are sorted by height) */
 		size_t lo = std::lower_bound(f.cz.begin(), f.cz.end(), (float)p[2] - 1.5f) - f.cz.begin();
 		size_t hi = std::upper_bound(f.cz.begin(), f.cz.end(), (float)p[2] + 1.5f) - f.cz.begin();
-		const float px = (float)((p[0] - ax0) * ic), py = (float)((p[1] - ay0) * ic);
-		uint16_t *a = acc.data();
+		/* cell (ix, iy)'s centre on p is the offset p - centre, in accumulator cell (bx - ix, by - iy): an integer
+		 * subtraction a vote. The box above keeps every vote a cell inside the accumulator: bx - ix lies in
+		 * [1, aw - 2] (bx >= mw, ix < mw) */
+		const int bx = (int)((p[0] - ax0 - f.mx0) * ic - 0.5), by = (int)((p[1] - ay0 - f.my0) * ic - 0.5);
+		const int64_t base = (int64_t)by * aw + bx;
 		/* a large face at one height (a plate's top): a spread subset of its cells votes as well (the peak and
 		 * the background thin alike), at a fraction of the cost */
 		const size_t stride = std::max<size_t>(1, (hi - lo) / 400);
-		for (size_t k = lo; k < hi; k += stride) {
-			float fx = px - cxs[k], fy = py - cys[k];
-			if (fx >= 0 && fy >= 0) {
-				int ai = (int)fx, aj = (int)fy;
-				if (ai < aw && aj < ah)
-					a[(size_t)aj * aw + ai]++;
-			}
-		}
+		for (size_t k = lo; k < hi; k += stride)
+			a[base - ((int64_t)ciy[k] * aw + cix[k])]++;
 	}
 	/* the peak of the 3x3 box sums: each row's 3-wide sums once, then three rows of those added */
 	std::vector<int> row3((size_t)aw * ah, 0);

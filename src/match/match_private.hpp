@@ -96,7 +96,7 @@ struct RestFace {
 	std::vector<float> map;
 	std::vector<float> cz, cx, cy; /* the defined cells sorted by height: height, centre x, centre y */
 	std::vector<uint8_t> cin;       /* of those, 1 when all four neighbours are defined (not on the outline) */
-	std::vector<float> cxs, cys;    /* their centres in cell units (cx / mcell): the translation vote's inner loop */
+	std::vector<int32_t> cix, ciy;  /* their cell indices: the translation vote's inner loop */
 };
 
 struct Model {

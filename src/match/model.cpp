@@ -895,8 +895,8 @@ void model_face_maps(Model &m, double cell)
 		f.cx.clear();
 		f.cy.clear();
 		f.cin.clear();
-		f.cxs.clear();
-		f.cys.clear();
+		f.cix.clear();
+		f.ciy.clear();
 		auto defined = [&](int ix, int iy) {
 			return ix >= 0 && iy >= 0 && ix < f.mw && iy < f.mh && !std::isnan(f.map[(size_t)iy * f.mw + ix]);
 		};
@@ -906,8 +906,8 @@ void model_face_maps(Model &m, double cell)
 			f.cz.push_back(o.first);
 			f.cx.push_back((float)(f.mx0 + (o.second % f.mw + 0.5) * cell));
 			f.cy.push_back((float)(f.my0 + (o.second / f.mw + 0.5) * cell));
-			f.cxs.push_back((float)(f.cx.back() / cell));
-			f.cys.push_back((float)(f.cy.back() / cell));
+			f.cix.push_back(ix);
+			f.ciy.push_back(iy);
 		}
 	}
 }
