@@ -651,6 +651,34 @@ static void upright_bracket_in_pieces_from_a_scan(void **state)
 	expect_one_from_scan("tests/data/scan_upright_bracket_in_pieces.ply", "bracket", truth, 0.5, 0.5, 2);
 }
 
+/* Two upright brackets from a rendered scan (bench_scan_match's upright pallet 15, cropped). The left one's
+ * inner wall is hidden: its base, a cluster of its own, fits a bracket 15 mm off that a rival scores better
+ * (ambiguous), while its wall's top gives the true pose. The ambiguous fit explains only voxels the clear one
+ * explains too: it is a second reading of the same part, and goes. */
+static void ambiguous_second_reading_dropped(void **state)
+{
+	(void)state;
+	cl_match *m = shipped_matcher();
+	cl_cloud c;
+	if (cl_cloud_read_ply("tests/data/scan_bracket_base_misfit.ply", &c) < 0)
+		fail_msg("%s", cl_err_msg());
+	cl_match_result r;
+	assert_int_equal(cl_match_run(m, &c, &r), 0);
+	if (r.n_detections != 2)
+		fail_msg("%zu detections of 2 brackets", r.n_detections);
+	const double truth[2][3] = { { 70.517, 192.954, 149.04 }, { 107.230, 164.587, 63.48 } };
+	for (int i = 0; i < 2; i++) {
+		cl_tf T = rest(truth[i][2], truth[i][0], truth[i][1]);
+		expect_pose(m, &r, 1, &T, 0.5, 0.5);
+	}
+	for (size_t i = 0; i < r.n_detections; i++)
+		assert_false(r.detections[i].ambiguous);
+	assert_int_equal(r.unknown_clusters, 0);
+	cl_match_result_finish(&r);
+	cl_cloud_finish(&c);
+	cl_match_destroy(m);
+}
+
 /* A pin lying on its side with its flat straight up, as a real round pin settles (its centre of mass under its
  * axis). The mesh's 128-facet cylinder rests on a facet whose normal is 1.4 degrees off that: held to the facet,
  * the fit was rolled 1.4 degrees (the flat's edges 0.15 mm off) on every daemon scan of the cell's test pallet.
@@ -1048,6 +1076,7 @@ int main(void)
 		cmocka_unit_test(part_beside_a_split_part),
 		cmocka_unit_test(pin_in_two_pieces_from_a_scan),
 		cmocka_unit_test(upright_bracket_in_pieces_from_a_scan),
+		cmocka_unit_test(ambiguous_second_reading_dropped),
 		cmocka_unit_test(lying_pin_rolls_to_its_flat),
 		cmocka_unit_test(standing_pin_yaw_left_free),
 		cmocka_unit_test(partial_view),

@@ -580,6 +580,37 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 			if (std::max(in_ij, in_ji) > 0.05)
 				drop_weaker(i, j);
 		}
+	/* an ambiguous fit of points that clear fits already account for is a second reading of the same part (a
+	 * split bracket's base fitted on its own at a pose 15 mm off, while its wall's top gave the true one): of
+	 * the voxels of its cluster it explains, 80 % or more explained by clear detections as well, it goes */
+	auto T_M_Q = [&](const cl_detection &d) { return (T_Q_P * pose_from_tf(d.T_P_M)).inverse(); };
+	for (size_t i = 0; i < dets.size(); i++) {
+		if (drop[i] || !dets[i].ambiguous)
+			continue;
+		std::vector<size_t> clear;
+		for (size_t j = 0; j < dets.size(); j++)
+			if (j != i && !drop[j] && !dets[j].ambiguous && near(dets[i], dets[j]))
+				clear.push_back(j);
+		if (clear.empty())
+			continue;
+		const Pose Ti = T_M_Q(dets[i]);
+		std::vector<Pose> Tc;
+		for (size_t j : clear)
+			Tc.push_back(T_M_Q(dets[j]));
+		size_t mine = 0, shared = 0;
+		for (int32_t v : s.clusters[dets[i].cluster]) {
+			if (!explains_voxel(mt.models[dets[i].model], s, Ti, v))
+				continue;
+			mine++;
+			for (size_t k = 0; k < clear.size(); k++)
+				if (explains_voxel(mt.models[dets[clear[k]].model], s, Tc[k], v)) {
+					shared++;
+					break;
+				}
+		}
+		if (mine > 0 && shared >= 0.8 * mine)
+			drop[i] = 1;
+	}
 	std::vector<cl_detection> kept;
 	for (size_t i = 0; i < dets.size(); i++)
 		if (!drop[i])

@@ -24,6 +24,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 #include <time.h>
 
 #define MAX_SAMPLES 1024
@@ -417,6 +418,10 @@ int main(int argc, char **argv)
 	}
 	if (getenv("BENCH_SCAN_PALLETS"))
 		pallets = atoi(getenv("BENCH_SCAN_PALLETS"));
+	if (save_dir && mkdir(save_dir, 0777) < 0 && errno != EEXIST) {
+		fprintf(stderr, "bench_scan_match: --save %s: %s\n", save_dir, strerror(errno));
+		return 1;
+	}
 	cl_log_set_level(CL_LOG_WARN);
 	static struct cell c;
 	if (cell_open(&c) < 0) {
