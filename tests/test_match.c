@@ -561,8 +561,14 @@ static void split_by_occlusion(void **state)
 	assert_int_equal(r.n_detections, 1);
 	expect_pose(f->m, &r, f->i_bracket, &pt.T_P_M, 0.2, 0.2);
 	assert_int_equal(r.unknown_clusters, 0);
-	/* the larger piece's detection explains the other: it is not fitted again */
+	/* the larger piece's detection explains the other: it is not fitted again, and the JSON says so */
 	assert_int_equal(r.clusters_pieces, r.n_clusters - 1);
+	char *js = cl_match_result_json(f->m, &r);
+	char want[64];
+	snprintf(want, sizeof want, "\"n_clusters\": %d, \"cluster_pieces\": %d", r.n_clusters, r.clusters_pieces);
+	assert_non_null(js);
+	assert_non_null(strstr(js, want));
+	free(js);
 	cl_match_result_finish(&r);
 }
 

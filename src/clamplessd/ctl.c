@@ -136,7 +136,6 @@ static json_t *detections_json(struct daemon *d, const cl_match_result *r)
 			json_object_set_new(json_array_get(list, i), "file", json_string(d->recipe->models[mi].file));
 		json_object_set_new(json_array_get(list, i), "margin", json_real(r->detections[i].margin));
 	}
-	json_object_set_new(j, "n_clusters", json_integer(r->n_clusters));
 	json_object_set_new(j, "points_used", json_integer((json_int_t)r->n_points_used));
 	return j;
 }

@@ -393,12 +393,13 @@ void cycle_match_done(struct daemon *d)
 						      det->ambiguous));
 	}
 	cl_info("cycle %llu: %zu detections, %d unknown clusters, matched in %.1f ms after the sweep (%d of %d clusters "
-		"during it, in %d looks)", (unsigned long long)d->cycle, d->match_result.n_detections,
-		d->match_result.unknown_clusters, d->times.match_ms, d->match_result.clusters_reused,
-		d->match_result.n_clusters, d->updates);
-	jrec(d, "detections", json_pack("{s:o, s:i, s:f, s:i, s:i}", "list", list, "unknown_clusters",
+		"during it, in %d looks; %d pieces of parts found in larger clusters)", (unsigned long long)d->cycle,
+		d->match_result.n_detections, d->match_result.unknown_clusters, d->times.match_ms,
+		d->match_result.clusters_reused, d->match_result.n_clusters, d->updates, d->match_result.clusters_pieces);
+	jrec(d, "detections", json_pack("{s:o, s:i, s:f, s:i, s:i, s:i}", "list", list, "unknown_clusters",
 					 d->match_result.unknown_clusters, "match_ms", d->times.match_ms, "clusters",
-					 d->match_result.n_clusters, "clusters_during_sweep", d->match_result.clusters_reused));
+					 d->match_result.n_clusters, "clusters_during_sweep", d->match_result.clusters_reused,
+					 "cluster_pieces", d->match_result.clusters_pieces));
 	set_state(d, ST_NEXT_STEP);
 }
 

@@ -950,6 +950,8 @@ char *cl_match_result_json(const cl_match *m, const cl_match_result *r)
 	}
 	json_object_set_new(root, "detections", arr);
 	json_object_set_new(root, "unknown_clusters", json_integer(r->unknown_clusters));
+	json_object_set_new(root, "n_clusters", json_integer(r->n_clusters));
+	json_object_set_new(root, "cluster_pieces", json_integer(r->clusters_pieces));
 	json_object_set_new(root, "time_ms", json_real(r->time_ms));
 	char *s = json_dumps(root, JSON_REAL_PRECISION(10) | JSON_PRESERVE_ORDER);
 	json_decref(root);

@@ -19,7 +19,8 @@ static void usage(FILE *f)
 		   "  CLOUD.ply: x y z (and optional normals) in the pallet frame, mm, pallet top at z = 0\n"
 		   "  FILE: an STL or PLY mesh in mm, or a PLY point cloud of a scanned part\n"
 		   "  SPEC: the model's symmetry, e.g. z:2,flip  z:inf  y:2@25,0,5 (see docs/matcher.md)\n"
-		   "  prints {\"detections\": [...], \"unknown_clusters\": N, \"time_ms\": T} (to FILE with --out)\n");
+		   "  prints {\"detections\": [...], \"unknown_clusters\": N, \"n_clusters\": C, \"cluster_pieces\": P,\n"
+		   "          \"time_ms\": T} (to FILE with --out; P: clusters that were pieces of a part found in a larger one)\n");
 }
 
 struct model_arg {
