@@ -1224,7 +1224,6 @@ void match_cluster(const Matcher &mt, const Scene &s, int ci, ClusterResult *out
 		d.cluster = ci;
 		set_fit(mt, s, best, &d);
 		out->dets.push_back(d);
-		out->scores.push_back(s1);
 		out->held.push_back(best.held);
 		found.push_back({ cands[chosen].model, best.T });
 		found_face.push_back(cands[chosen].face);

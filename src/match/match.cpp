@@ -324,13 +324,28 @@ void cl_match_result_finish(cl_match_result *r)
 	memset(r, 0, sizeof *r);
 }
 
+/* A detection placed in the scene: its model and T_M_Q, for explains_voxel. */
+typedef std::pair<const Model *, Pose> Placed;
+static Placed placed(const Matcher &mt, const Scene &s, const cl_detection &d)
+{
+	return { &mt.models[d.model], (s.T_P_Q.inverse() * pose_from_tf(d.T_P_M)).inverse() };
+}
+
+static bool any_explains(const Scene &s, const std::vector<Placed> &by, int32_t v)
+{
+	for (const Placed &b : by)
+		if (explains_voxel(*b.first, s, b.second, v))
+			return true;
+	return false;
+}
+
 /* A part split by occlusion lies in two clusters (an upright bracket's base and the top of its wall, cut
  * apart by the inner wall no camera above sees), and each piece alone leads to the whole part: two full fits of
  * one part, of which the merge keeps one. So a cluster close to a larger one waits for it, and is not matched
  * when the larger one's clear detections already explain all of it but a remainder too small to be a part
- * (fewer voxels than min_cluster_voxels, where match_cluster stops too). An ambiguous detection, or one
- * its points let slide, explains nothing here: the piece's own fit may be the right one. The decision depends only on the larger cluster's
- * result, never on timing: the answer is the same on any thread count.
+ * (fewer voxels than min_cluster_voxels, where match_cluster stops too). An ambiguous detection, or one its
+ * points let slide, explains nothing here: the piece's own fit may be the right one. The decision depends only
+ * on the larger cluster's result, never on timing: the answer is the same on any thread count.
  * deps[k]: the clusters todo[k] waits for (larger ones in todo, or ones already done). */
 static std::vector<std::vector<int>> piece_deps(const Scene &s, const std::vector<int> &todo,
 						const std::vector<ClusterResult> &res)
@@ -376,28 +391,22 @@ static std::vector<std::vector<int>> piece_deps(const Scene &s, const std::vecto
 static bool explained_by(const Matcher &mt, const Scene &s, int ci, const std::vector<int> &deps,
 			 const std::vector<ClusterResult> &res)
 {
-	const Pose T_Q_P = s.T_P_Q.inverse();
-	std::vector<std::pair<const Model *, Pose>> by; /* model, T_M_Q */
+	std::vector<Placed> by;
 	for (int i : deps)
 		for (size_t k = 0; k < res[i].dets.size(); k++) {
 			const cl_detection &d = res[i].dets[k];
 			/* a fit free to slide one way (a lying pin with an end hidden: its points hold it along the axis
-			 * at 0.01 of across it, or less) explains the other piece wherever it slid to: the piece's own fit
-			 * and the merge decide */
+			 * at 0.015 of across it, or less) explains the other piece wherever it slid to: the piece's own
+			 * fit and the merge decide */
 			if (!d.ambiguous && res[i].held[k] >= 0.05)
-				by.push_back({ &mt.models[d.model], (T_Q_P * pose_from_tf(d.T_P_M)).inverse() });
+				by.push_back(placed(mt, s, d));
 		}
 	if (by.empty())
 		return false;
-	const std::vector<int32_t> &vox = s.clusters[ci];
 	size_t left = 0;
-	for (int32_t v : vox) {
-		bool e = false;
-		for (size_t b = 0; b < by.size() && !e; b++)
-			e = explains_voxel(*by[b].first, s, by[b].second, v);
-		if (!e && ++left >= (size_t)mt.p.min_cluster_voxels)
+	for (int32_t v : s.clusters[ci])
+		if (!any_explains(s, by, v) && ++left >= (size_t)mt.p.min_cluster_voxels)
 			return false;
-	}
 	return true;
 }
 
@@ -583,31 +592,22 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 	/* an ambiguous fit of points that clear fits already account for is a second reading of the same part (a
 	 * split bracket's base fitted on its own at a pose 15 mm off, while its wall's top gave the true one): of
 	 * the voxels of its cluster it explains, 80 % or more explained by clear detections as well, it goes */
-	auto T_M_Q = [&](const cl_detection &d) { return (T_Q_P * pose_from_tf(d.T_P_M)).inverse(); };
 	for (size_t i = 0; i < dets.size(); i++) {
 		if (drop[i] || !dets[i].ambiguous)
 			continue;
-		std::vector<size_t> clear;
+		std::vector<Placed> clear;
 		for (size_t j = 0; j < dets.size(); j++)
 			if (j != i && !drop[j] && !dets[j].ambiguous && near(dets[i], dets[j]))
-				clear.push_back(j);
+				clear.push_back(placed(mt, s, dets[j]));
 		if (clear.empty())
 			continue;
-		const Pose Ti = T_M_Q(dets[i]);
-		std::vector<Pose> Tc;
-		for (size_t j : clear)
-			Tc.push_back(T_M_Q(dets[j]));
+		const Placed me = placed(mt, s, dets[i]);
 		size_t mine = 0, shared = 0;
-		for (int32_t v : s.clusters[dets[i].cluster]) {
-			if (!explains_voxel(mt.models[dets[i].model], s, Ti, v))
-				continue;
-			mine++;
-			for (size_t k = 0; k < clear.size(); k++)
-				if (explains_voxel(mt.models[dets[clear[k]].model], s, Tc[k], v)) {
-					shared++;
-					break;
-				}
-		}
+		for (int32_t v : s.clusters[dets[i].cluster])
+			if (explains_voxel(*me.first, s, me.second, v)) {
+				mine++;
+				shared += any_explains(s, clear, v);
+			}
 		if (mine > 0 && shared >= 0.8 * mine)
 			drop[i] = 1;
 	}
@@ -616,16 +616,15 @@ static int merge_results(const Matcher &mt, const Scene &s, const std::vector<Cl
 		if (!drop[i])
 			kept.push_back(dets[i]);
 	/* leftovers explained by some detection (a split part's other half) are not unknown */
+	std::vector<Placed> kept_at;
+	for (const cl_detection &d : kept)
+		kept_at.push_back(placed(mt, s, d));
 	int unknown = 0;
 	for (const ClusterResult &r : res)
 		for (const auto &lv : r.leftovers) {
 			size_t explained = 0;
 			for (int32_t v : lv)
-				for (const cl_detection &d : kept)
-					if (explains_voxel(mt.models[d.model], s, (T_Q_P * pose_from_tf(d.T_P_M)).inverse(), v)) {
-						explained++;
-						break;
-					}
+				explained += any_explains(s, kept_at, v);
 			if (explained < lv.size() / 2)
 				unknown++;
 		}

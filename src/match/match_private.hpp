@@ -314,7 +314,6 @@ struct ClusterResult {
 	bool done = false;  /* match_cluster ran on it, or it is a piece */
 	bool piece = false; /* not matched: a piece of a part a larger cluster's detection explains */
 	std::vector<cl_detection> dets;
-	std::vector<double> scores;                  /* of each detection, for merging */
 	std::vector<double> held;                    /* of each detection: how well its points hold it in x, y */
 	std::vector<std::vector<int32_t>> leftovers; /* unexplained components (voxel ids) */
 };
