@@ -572,8 +572,8 @@ static void split_by_occlusion(void **state)
 	cl_match_result_finish(&r);
 }
 
-/* A box in the corner of the split bracket's L, 6 mm from its long leg: its cluster waits for the bracket's larger piece,
- * whose detection does not explain it, so it is matched. */
+/* A box in the corner of the split bracket's L, 6 mm from its long leg, within the piece rule's 12 mm reach: the
+ * bracket's detection does not explain the box's cluster, so the box is matched. */
 static void part_beside_a_split_part(void **state)
 {
 	fixture *f = *state;
@@ -638,8 +638,8 @@ static void expect_one_from_scan(const char *ply, const char *model, const doubl
 
 /* A lying pin in two clusters. Each piece's fit is a pin; the shorter one's slid 5.3 mm along the axis, where
  * its surface lies on the other's: they are one part, and the stronger fit (the true one) is kept. The larger
- * piece's fit is ambiguous (a rival pose scores as well), so the smaller piece is fitted too, not taken as
- * explained. */
+ * piece's points hold its pin only weakly along the axis (icp's held under 0.05), so that fit explains no other
+ * piece: the smaller piece is fitted too, and the merge chooses. */
 static void pin_in_two_pieces_from_a_scan(void **state)
 {
 	(void)state;
